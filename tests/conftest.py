@@ -1,0 +1,44 @@
+"""Strict settings and shared fixtures for the bevjax test suite.
+
+Eight fake CPU devices are made available before JAX initialises its backends so
+that sharding tests (jit + NamedSharding, pmap) run on any machine. Rank promotion
+raises, so implicit broadcasting between arrays of different rank is a bug here.
+"""
+
+import os
+
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+).strip()
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+# Reuse compiled executables between test runs on the same machine (fast local loops).
+jax.config.update(
+    "jax_compilation_cache_dir",
+    os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"),
+)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A fresh, seeded numpy generator per test."""
+    return np.random.default_rng(0)
+
+
+@pytest.fixture
+def key() -> jax.Array:
+    """A fresh, seeded JAX PRNG key per test."""
+    return jax.random.key(0)
+
+
+@pytest.fixture(scope="session")
+def num_fake_devices() -> int:
+    n = jax.device_count()
+    assert n >= 8, f"tests expect 8 fake CPU devices, found {n}"
+    return n
