@@ -1,0 +1,468 @@
+"""Bilinear sampling of feature rows and multi-scale deformable attention.
+
+One sampling primitive serves the whole model: `bilinear_sample` reads a feature map stored
+as rows `value [H*W, C]` (flat index row * W + col) at normalised points `(x, y)` with the
+semantics of PyTorch `grid_sample(..., mode='bilinear', padding_mode='zeros',
+align_corners=False)`: pixel coordinate = location * size - 0.5, x indexes columns (W), y
+indexes rows (H), and a corner that falls outside the map contributes zero.
+
+`multi_scale_deformable_attention` is the same sampler applied per (batch, query, head) over
+all levels at once: each sampling point becomes four (row index, weight) pairs, the attention
+weight is folded into the bilinear weight, and one gather of rows plus a weighted sum gives
+the output. Level offsets and the head are folded into the row index, so the four corners of
+every point of every level of every head are read by a single gather ("packed").
+
+The default implementation (`chunked`) walks the (batch, query) rows in fixed-size chunks
+so memory stays at inputs + outputs + one chunk, forward and backward (custom VJP: the value
+gradient is a chunked scatter-add). `bilinear_sample` is its one-level, one-head,
+one-point case. Unchunked layouts (one gather vs four, vmap vs lax.map over heads) stay
+selectable through `impl=` for `experiments/benchmarks/ops.py`.
+
+Precision: corner positions and weights are always computed in float32 (a bfloat16 pixel
+coordinate on a 200-pixel-wide map is off by up to half a pixel), and the weighted sum
+accumulates in float32. Outputs are returned in the dtype of `value`.
+"""
+
+import math
+from collections.abc import Sequence
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+# Implementations of multi_scale_deformable_attention (`IMPLS`, defined further down).
+#   packed_vmap:  corners of all levels and points in one gather; vmap over batch and heads
+#   packed_map:   same gather; lax.map over heads (vmap over batch inside)
+#   corners_vmap: one gather per bilinear corner (four gathers); vmap over batch and heads
+#   corners_map:  four gathers; lax.map over heads
+#   chunked:      packed gather over (batch, query) rows in bounded-memory chunks, custom
+#                 VJP (chunked scatter-add value gradient); the default
+#   chunked_remat: same forward, autodiff through a rematerialised scan
+DEFAULT_IMPL = "chunked"
+
+
+def _corner_indices_and_weights(
+    locations: jax.Array, height: int, width: int
+) -> tuple[jax.Array, jax.Array]:
+    """Flat row indices and bilinear weights of the four corners around each point.
+
+    Args:
+      locations: [..., 2] normalised (x, y); any real values (outside [0, 1] is fine).
+      height, width: the map's static size.
+
+    Returns:
+      indices [..., 4] int32 in [0, H*W) (out-of-range corners are clamped to a valid row),
+      weights [..., 4] float32 (float64 for float64 inputs), zero for corners outside the map.
+      Corner order (x0, y0), (x1, y0), (x0, y1), (x1, y1).
+    """
+    locations = locations.astype(_at_least_float32(locations.dtype))
+    # align_corners=False: the centre of pixel i sits at normalised (i + 0.5) / size.
+    x = locations[..., 0] * width - 0.5
+    y = locations[..., 1] * height - 0.5
+    x0 = jnp.floor(x)
+    y0 = jnp.floor(y)
+    # Gradients w.r.t. the location flow through the fractional parts only (floor has none).
+    fx = x - x0
+    fy = y - y0
+    x0 = x0.astype(jnp.int32)
+    y0 = y0.astype(jnp.int32)
+    x1 = x0 + 1
+    y1 = y0 + 1
+    cols = jnp.stack([x0, x1, x0, x1], axis=-1)
+    rows = jnp.stack([y0, y0, y1, y1], axis=-1)
+    weights = jnp.stack(
+        [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy], axis=-1
+    )
+    inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+    weights = jnp.where(inside, weights, 0.0)
+    indices = jnp.clip(rows, 0, height - 1) * width + jnp.clip(cols, 0, width - 1)
+    return indices, weights
+
+
+def _at_least_float32(*dtypes) -> jnp.dtype:
+    """float32 for bfloat16/float16/float32 inputs; float64 only if an input is float64."""
+    return jnp.result_type(jnp.float32, *dtypes)
+
+
+def _gather_rows(value: jax.Array, indices: jax.Array) -> jax.Array:
+    """value [S, C], indices [...] int32 already in [0, S) -> [..., C]."""
+    # Indices are clamped by construction, so skip XLA's bounds handling.
+    return value.at[indices].get(mode="promise_in_bounds")
+
+
+def bilinear_sample(
+    value: jax.Array, spatial_shape: tuple[int, int], locations: jax.Array
+) -> jax.Array:
+    """Bilinearly sample a row-major feature map at normalised points.
+
+    grid_sample semantics with align_corners=False and zero padding: pixel = loc * size - 0.5;
+    x indexes W (columns), y indexes H (rows).
+
+    Args:
+      value: [H*W, C] feature rows, flat index row * W + col; float32 or bfloat16.
+      spatial_shape: static (H, W).
+      locations: [P, 2] normalised (x, y) (any leading shape [..., 2] works the same way);
+        points outside [0, 1] read zeros where their corners fall outside the map.
+
+    Returns:
+      [P, C] (or [..., C]) in value.dtype, accumulated in float32.
+    """
+    height, width = _check_spatial_shape(spatial_shape, "spatial_shape")
+    value, locations = jnp.asarray(value), jnp.asarray(locations)
+    if value.ndim != 2 or value.shape[0] != height * width:
+        raise ValueError(
+            f"value must have shape [H*W, C] = [{height * width}, C] for spatial_shape "
+            f"{(height, width)}, got {value.shape}"
+        )
+    if locations.ndim < 1 or locations.shape[-1] != 2:
+        raise ValueError(f"locations must have shape [P, 2] (x, y), got {locations.shape}")
+    # The one-level, one-head, one-point case of the chunked deformable attention, so large
+    # samplings (BEV warp, DCNv2) get its bounded memory and scatter-add VJP too.
+    points = math.prod(locations.shape[:-1])
+    out = _msda_chunked(
+        ((height, width),),
+        value.reshape(1, height * width, 1, value.shape[-1]),
+        locations.reshape(1, points, 1, 1, 1, 2),
+        jnp.ones((1, points, 1, 1, 1), _at_least_float32(locations.dtype)),
+    )
+    return out.reshape(*locations.shape[:-1], value.shape[-1]).astype(value.dtype)
+
+
+def _check_spatial_shape(shape: Sequence[int], name: str) -> tuple[int, int]:
+    try:
+        height, width = (int(s) for s in shape)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a static pair (H, W) of ints, got {shape!r}") from None
+    if height <= 0 or width <= 0:
+        raise ValueError(f"{name} must be positive (H, W), got {(height, width)}")
+    return height, width
+
+
+def _packed_indices_and_weights(
+    spatial_shapes: tuple[tuple[int, int], ...],
+    sampling_locations: jax.Array,
+    attention_weights: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Row indices into the concatenated levels and combined weights, heads first.
+
+    sampling_locations [bs, nq, heads, L, P, 2], attention_weights [bs, nq, heads, L, P] ->
+    indices [bs, heads, nq, L*P*4] int32, weights [bs, heads, nq, L*P*4] float32.
+    """
+    bs, nq, heads, levels, points, _ = sampling_locations.shape
+    level_indices, level_weights = [], []
+    start = 0
+    for level, (height, width) in enumerate(spatial_shapes):
+        idx, w = _corner_indices_and_weights(sampling_locations[:, :, :, level], height, width)
+        level_indices.append(idx + start)
+        level_weights.append(w)
+        start += height * width
+    indices = jnp.stack(level_indices, axis=3)  # [bs, nq, heads, L, P, 4]
+    weights = jnp.stack(level_weights, axis=3)
+    weights = weights * attention_weights.astype(weights.dtype)[..., None]
+    indices = indices.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
+    weights = weights.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
+    return indices, weights
+
+
+def _weighted_gather(value: jax.Array, indices: jax.Array, weights: jax.Array) -> jax.Array:
+    """value [S, dh], indices/weights [nq, K] -> [nq, dh] float32 = sum_k w * value[idx]."""
+    accumulate = _at_least_float32(value.dtype, weights.dtype)
+    rows = _gather_rows(value, indices).astype(accumulate)  # [nq, K, dh]
+    return jnp.einsum("qk,qkd->qd", weights, rows, precision=jax.lax.Precision.HIGHEST)
+
+
+def _corner_wise_gather(value: jax.Array, indices: jax.Array, weights: jax.Array) -> jax.Array:
+    """Same as `_weighted_gather` but one gather per bilinear corner (K = L*P*4, corner last)."""
+    nq, k = indices.shape
+    indices = indices.reshape(nq, k // 4, 4)
+    weights = weights.reshape(nq, k // 4, 4)
+    out = _weighted_gather(value, indices[..., 0], weights[..., 0])
+    for corner in range(1, 4):
+        out = out + _weighted_gather(value, indices[..., corner], weights[..., corner])
+    return out
+
+
+def _over_batch_and_heads_vmap(per_head):
+    # value [bs, heads, S, dh], indices/weights [bs, heads, nq, K] -> [bs, heads, nq, dh]
+    return jax.vmap(jax.vmap(per_head))
+
+
+def _over_heads_map(per_head):
+    def run(value, indices, weights):
+        per_batch = jax.vmap(per_head)
+        # lax.map walks the leading axis: put heads first.
+        out = jax.lax.map(
+            lambda args: per_batch(*args),
+            (value.swapaxes(0, 1), indices.swapaxes(0, 1), weights.swapaxes(0, 1)),
+        )
+        return out.swapaxes(0, 1)
+
+    return run
+
+
+# ---------------------------------------------------------------- chunked, bounded memory
+#
+# XLA on CPU does not fuse a gather into the reduction that consumes it, so the unchunked
+# implementations above materialise every gathered row ([bs, heads, nq, L*P*4, dh] floats,
+# 8 GiB at the base SCA shape) and every corner index and weight (1 GiB more). The chunked
+# form walks the (batch, query) rows in chunks with lax.map (a scan) and computes corner
+# indices, weights and gathered rows inside the chunk, so no more than one chunk of them is
+# ever alive. It reads `value [bs, S, heads, dh]` in place as rows [bs*S*heads, dh] (no
+# transpose) and writes [bs*nq, heads*dh] directly in the output layout.
+#
+# Its custom VJP keeps that bound in the backward pass: per chunk it recomputes indices and
+# weights, takes the weight gradient as <gathered row, output cotangent> and pulls it back
+# to locations and attention weights, and scatter-adds (weight * cotangent) rows into a
+# float32 value-gradient carry. Plain autodiff of the scan (`chunked_remat` with the body
+# rematerialised) gives the same numbers; without remat it would save every chunk's gathered
+# rows as residuals.
+
+# Gathered floats per chunk; None picks per backend at trace time. On CPU, chunks of about
+# 4 MiB of gathered rows were fastest (cache-sized; 2**22 and 2**24 were 1.5-3x slower on
+# tiny SCA/TSA); on accelerators every loop trip costs kernel launches, so chunks are large.
+CHUNK_ELEMENTS: int | None = None
+_CHUNK_ELEMENTS_BY_BACKEND = {"cpu": 2**20}
+_CHUNK_ELEMENTS_ACCELERATOR = 2**26
+
+
+def _chunk_rows(num_rows: int, floats_per_row: int) -> tuple[int, int]:
+    """(rows_per_chunk, num_chunks) within the CHUNK_ELEMENTS budget. Prefers a chunk size
+    that divides num_rows (down to half the budget) so the inputs need no padded copy."""
+    budget = CHUNK_ELEMENTS
+    if budget is None:
+        budget = _CHUNK_ELEMENTS_BY_BACKEND.get(jax.default_backend(), _CHUNK_ELEMENTS_ACCELERATOR)
+    cap = max(1, min(num_rows, budget // max(1, floats_per_row)))
+    rows_per_chunk = next((d for d in range(cap, cap // 2, -1) if num_rows % d == 0), cap)
+    num_chunks = -(-num_rows // rows_per_chunk)
+    return rows_per_chunk, num_chunks
+
+
+def _chunked(x: jax.Array, rows_per_chunk: int, num_chunks: int) -> jax.Array:
+    """[R, ...] -> [num_chunks, rows_per_chunk, ...], zero-padded at the end (a padded row
+    has zero attention weight, so it reads nothing and adds no gradient)."""
+    pad = num_chunks * rows_per_chunk - x.shape[0]
+    if pad:
+        x = jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1))
+    return x.reshape(num_chunks, rows_per_chunk, *x.shape[1:])
+
+
+def _unchunked(x: jax.Array, num_rows: int) -> jax.Array:
+    return x.reshape(-1, *x.shape[2:])[:num_rows]
+
+
+def _row_weights_and_indices(
+    spatial_shapes: tuple[tuple[int, int], ...],
+    value_shape: tuple[int, ...],
+    batch_index: jax.Array,
+    locations: jax.Array,
+    attention_weights: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Combined weights and flat value rows for a chunk of (batch, query) rows.
+
+    batch_index [r] int32, locations [r, heads, L, P, 2], attention_weights [r, heads, L, P]
+    -> weights [r, heads, L*P*4] (float32 or wider), indices [r, heads, L*P*4] int32 into
+    value viewed as rows [bs*S*heads, dh]: ((b * S + level_start + pixel) * heads + head).
+    """
+    _, length, heads, _ = value_shape
+    rows = locations.shape[0]
+    level_indices, level_weights = [], []
+    start = 0
+    for level, (height, width) in enumerate(spatial_shapes):
+        idx, w = _corner_indices_and_weights(locations[:, :, level], height, width)
+        level_indices.append(idx + start)
+        level_weights.append(w)
+        start += height * width
+    pixel = jnp.stack(level_indices, axis=2)  # [r, heads, L, P, 4]
+    weights = jnp.stack(level_weights, axis=2)
+    weights = weights * attention_weights.astype(weights.dtype)[..., None]
+    token = batch_index.reshape(rows, 1, 1, 1, 1) * length + pixel
+    head = jnp.arange(heads, dtype=jnp.int32).reshape(1, heads, 1, 1, 1)
+    indices = token * heads + head
+    return weights.reshape(rows, heads, -1), indices.reshape(rows, heads, -1)
+
+
+def _chunk_forward(spatial_shapes, value, batch_index, locations, attention_weights):
+    """One chunk: -> [r, heads*dh] float32 (or wider)."""
+    bs, length, heads, dh = value.shape
+    weights, indices = _row_weights_and_indices(
+        spatial_shapes, value.shape, batch_index, locations, attention_weights
+    )
+    accumulate = _at_least_float32(value.dtype, weights.dtype)
+    rows = _gather_rows(value.reshape(bs * length * heads, dh), indices).astype(accumulate)
+    out = jnp.einsum("rhk,rhkd->rhd", weights, rows, precision=jax.lax.Precision.HIGHEST)
+    return out.reshape(out.shape[0], heads * dh)
+
+
+def _rows_and_chunks(value, sampling_locations, attention_weights):
+    """Flatten (batch, query) into rows and cut rows and per-row inputs into chunks."""
+    bs, _, heads, dh = value.shape
+    nq, levels, points = (
+        sampling_locations.shape[1],
+        sampling_locations.shape[3],
+        sampling_locations.shape[4],
+    )
+    num_rows = bs * nq
+    rows_per_chunk, num_chunks = _chunk_rows(num_rows, heads * levels * points * 4 * dh)
+    batch_index = jnp.repeat(jnp.arange(bs, dtype=jnp.int32), nq)
+    chunks = tuple(
+        _chunked(x, rows_per_chunk, num_chunks)
+        for x in (
+            batch_index,
+            sampling_locations.reshape(num_rows, *sampling_locations.shape[2:]),
+            attention_weights.reshape(num_rows, *attention_weights.shape[2:]),
+        )
+    )
+    return num_rows, rows_per_chunk, num_chunks, chunks
+
+
+def _msda_scan(spatial_shapes, value, sampling_locations, attention_weights, remat=False):
+    bs, _, heads, dh = value.shape
+    nq = sampling_locations.shape[1]
+    num_rows, _, _, chunks = _rows_and_chunks(value, sampling_locations, attention_weights)
+
+    def body(chunk):
+        return _chunk_forward(spatial_shapes, value, *chunk)
+
+    out = jax.lax.map(jax.checkpoint(body) if remat else body, chunks)
+    return _unchunked(out, num_rows).reshape(bs, nq, heads * dh)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _msda_chunked(spatial_shapes, value, sampling_locations, attention_weights):
+    return _msda_scan(spatial_shapes, value, sampling_locations, attention_weights)
+
+
+def _msda_chunked_fwd(spatial_shapes, value, sampling_locations, attention_weights):
+    out = _msda_scan(spatial_shapes, value, sampling_locations, attention_weights)
+    return out, (value, sampling_locations, attention_weights)
+
+
+def _msda_chunked_bwd(spatial_shapes, residuals, cotangent):
+    value, sampling_locations, attention_weights = residuals
+    bs, length, heads, dh = value.shape
+    num_rows, rows_per_chunk, num_chunks, chunks = _rows_and_chunks(*residuals)
+    cotangent_chunks = _chunked(cotangent.reshape(num_rows, heads, dh), rows_per_chunk, num_chunks)
+    value_rows = value.reshape(bs * length * heads, dh)
+    accumulate = _at_least_float32(value.dtype, sampling_locations.dtype, attention_weights.dtype)
+
+    def step(value_grad, chunk):
+        batch_index, locations, weights_in, out_grad = chunk
+        out_grad = out_grad.astype(accumulate)  # [r, heads, dh]
+        weights, pullback, indices = jax.vjp(
+            lambda l, a: _row_weights_and_indices(spatial_shapes, value.shape, batch_index, l, a),
+            locations,
+            weights_in,
+            has_aux=True,
+        )
+        rows = _gather_rows(value_rows, indices).astype(accumulate)  # [r, heads, K, dh]
+        weight_grad = jnp.einsum(
+            "rhkd,rhd->rhk", rows, out_grad, precision=jax.lax.Precision.HIGHEST
+        )
+        location_grad, attention_grad = pullback(weight_grad.astype(weights.dtype))
+        updates = weights.astype(accumulate)[..., None] * out_grad[:, :, None, :]
+        value_grad = value_grad.at[indices].add(updates, mode="promise_in_bounds")
+        return value_grad, (location_grad, attention_grad)
+
+    value_grad, (location_grad, attention_grad) = jax.lax.scan(
+        step, jnp.zeros(value_rows.shape, accumulate), (*chunks[:], cotangent_chunks)
+    )
+    return (
+        value_grad.reshape(value.shape).astype(value.dtype),
+        _unchunked(location_grad, num_rows)
+        .reshape(sampling_locations.shape)
+        .astype(sampling_locations.dtype),
+        _unchunked(attention_grad, num_rows)
+        .reshape(attention_weights.shape)
+        .astype(attention_weights.dtype),
+    )
+
+
+_msda_chunked.defvjp(_msda_chunked_fwd, _msda_chunked_bwd)
+
+# Implementations that take the op's own arguments (spatial_shapes, value, locations, weights).
+_CHUNKED_IMPLS = {
+    "chunked": _msda_chunked,
+    "chunked_remat": partial(_msda_scan, remat=True),
+}
+
+
+# Implementations over precomputed [bs, heads, nq, L*P*4] indices and weights.
+_PACKED_IMPLS = {
+    "packed_vmap": _over_batch_and_heads_vmap(_weighted_gather),
+    "packed_map": _over_heads_map(_weighted_gather),
+    "corners_vmap": _over_batch_and_heads_vmap(_corner_wise_gather),
+    "corners_map": _over_heads_map(_corner_wise_gather),
+}
+IMPLS = (*_CHUNKED_IMPLS, *_PACKED_IMPLS)
+
+
+def multi_scale_deformable_attention(
+    value: jax.Array,
+    spatial_shapes: Sequence[tuple[int, int]],
+    sampling_locations: jax.Array,
+    attention_weights: jax.Array,
+    *,
+    impl: str = DEFAULT_IMPL,
+) -> jax.Array:
+    """Multi-scale deformable attention (the reference `multi_scale_deformable_attn_pytorch`).
+
+    For every query, head, level and point, samples that level's map of the head's value
+    bilinearly (grid_sample, align_corners=False, zero padding) and sums the samples weighted
+    by `attention_weights` (used as given; the caller applies the softmax).
+
+    Args:
+      value: [bs, sum(H_l*W_l), heads, dh], levels concatenated in `spatial_shapes` order,
+        each level row-major (row * W_l + col). float32 or bfloat16.
+      spatial_shapes: static sequence of (H_l, W_l), one per level.
+      sampling_locations: [bs, nq, heads, levels, points, 2] normalised (x, y).
+      attention_weights: [bs, nq, heads, levels, points].
+      impl: one of `IMPLS` (same result; different gather layout, for benchmarking).
+
+    Returns:
+      [bs, nq, heads * dh] in value.dtype (heads major, then dh), accumulated in float32.
+    """
+    shapes = tuple(
+        _check_spatial_shape(s, f"spatial_shapes[{i}]") for i, s in enumerate(spatial_shapes)
+    )
+    if not shapes:
+        raise ValueError("spatial_shapes must name at least one level (H_l, W_l)")
+    value = jnp.asarray(value)
+    sampling_locations = jnp.asarray(sampling_locations)
+    attention_weights = jnp.asarray(attention_weights)
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+    total = sum(h * w for h, w in shapes)
+    levels = len(shapes)
+    if value.ndim != 4 or value.shape[1] != total:
+        raise ValueError(
+            f"value must have shape [bs, sum(H_l*W_l)={total}, heads, dh] for spatial_shapes "
+            f"{shapes}, got {value.shape}"
+        )
+    bs, _, heads, dh = value.shape
+    if (
+        sampling_locations.ndim != 6
+        or sampling_locations.shape[0] != bs
+        or sampling_locations.shape[2] != heads
+        or sampling_locations.shape[3] != levels
+        or sampling_locations.shape[5] != 2
+    ):
+        raise ValueError(
+            f"sampling_locations must have shape [bs={bs}, nq, heads={heads}, "
+            f"levels={levels}, points, 2], got {sampling_locations.shape}"
+        )
+    nq, points = sampling_locations.shape[1], sampling_locations.shape[4]
+    expected = (bs, nq, heads, levels, points)
+    if attention_weights.shape != expected:
+        raise ValueError(
+            f"attention_weights must have shape [bs, nq, heads, levels, points] = "
+            f"{list(expected)}, got {attention_weights.shape}"
+        )
+
+    if impl in _CHUNKED_IMPLS:
+        out = _CHUNKED_IMPLS[impl](shapes, value, sampling_locations, attention_weights)
+        return out.astype(value.dtype)
+    indices, weights = _packed_indices_and_weights(shapes, sampling_locations, attention_weights)
+    value_by_head = value.transpose(0, 2, 1, 3)  # [bs, heads, S, dh]
+    out = _PACKED_IMPLS[impl](value_by_head, indices, weights)  # [bs, heads, nq, dh] float32
+    out = out.transpose(0, 2, 1, 3).reshape(bs, nq, heads * dh)
+    return out.astype(value.dtype)

@@ -1,0 +1,164 @@
+"""Deformable attention op: forward and forward+backward time and memory per implementation.
+
+  python -m experiments.bench --mode=ops                          # tiny and base shapes
+  python -m experiments.bench --mode=ops --ops_shapes=tiny --ops_reps=5
+  python -m experiments.bench --mode=ops --ops_shapes=base_sca --ops_impls=packed_vmap
+
+Shapes (SPEC 1; dh = 256 / 8 heads = 32). SCA runs the six cameras as the batch with a
+static capacity of hit queries per camera; TSA runs the two queues (history, current) as
+the batch over every BEV query:
+  tiny_sca  6 cams x 1500 hit queries, 1 level 15x25 (800x480 image, C5 stride 32), 8 points
+  tiny_tsa  2 queues x 2500 queries (50x50 BEV), 1 level 50x50, 4 points
+  base_sca  6 cams x 10000 hit queries, 4 levels 116x200 58x100 29x50 15x25, 8 points
+  base_tsa  2 queues x 40000 queries (200x200 BEV), 1 level 200x200, 4 points
+
+Memory is what XLA plans for the compiled executable (`compiled.memory_analysis()`):
+argument + output + temporaries - aliased bytes. On CPU there is no device allocator to
+ask for a measured peak, so this is the planned peak of the one executable, not process RSS.
+Entries planning more than --ops_max_mib are compiled and listed but not run ("-" times),
+so the unchunked implementations at base size do not exhaust a shared machine.
+fwd+bwd is one jitted function returning the gradients w.r.t. value, sampling locations and
+attention weights of <output, fixed random cotangent>.
+"""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import flags
+
+from bevjax.ops.deformable import IMPLS, multi_scale_deformable_attention
+
+# name: (batch, queries, heads, dh, points, level shapes)
+SHAPES = {
+    "tiny_sca": (6, 1500, 8, 32, 8, ((15, 25),)),
+    "tiny_tsa": (2, 2500, 8, 32, 4, ((50, 50),)),
+    "base_sca": (6, 10000, 8, 32, 8, ((116, 200), (58, 100), (29, 50), (15, 25))),
+    "base_tsa": (2, 40000, 8, 32, 4, ((200, 200),)),
+}
+GROUPS = {"tiny": ("tiny_sca", "tiny_tsa"), "base": ("base_sca", "base_tsa")}
+
+flags.DEFINE_list(
+    "ops_shapes", ["tiny", "base"], f"Shape names {tuple(SHAPES)} or groups {tuple(GROUPS)}."
+)
+flags.DEFINE_list("ops_impls", list(IMPLS), f"Implementations among {IMPLS}.")
+flags.DEFINE_integer("ops_reps", 3, "Timed repetitions per entry (fastest reported).")
+flags.DEFINE_enum("ops_dtype", "float32", ["float32", "bfloat16"], "dtype of all inputs.")
+flags.DEFINE_bool("ops_backward", True, "Also time forward+backward.")
+flags.DEFINE_bool("ops_memory_only", False, "Compile and report memory without running.")
+flags.DEFINE_integer(
+    "ops_max_mib", 3072, "Compile but do not run executables planning more than this (MiB)."
+)
+
+
+def make_inputs(name: str, dtype) -> tuple:
+    batch, queries, heads, dh, points, shapes = SHAPES[name]
+    rng = np.random.default_rng(0)
+    total = sum(h * w for h, w in shapes)
+    levels = len(shapes)
+    value = rng.normal(size=(batch, total, heads, dh)).astype(np.float32)
+    # Locations slightly beyond [0, 1] so the zero-padding path is exercised too.
+    locations = rng.uniform(-0.05, 1.05, (batch, queries, heads, levels, points, 2))
+    weights = rng.uniform(size=(batch, queries, heads, levels, points))
+    weights = weights / weights.sum(axis=(-2, -1), keepdims=True)
+    cotangent = rng.normal(size=(batch, queries, heads * dh))
+    arrays = [jnp.asarray(a, dtype) for a in (value, locations, weights, cotangent)]
+    return shapes, arrays
+
+
+def _planned_bytes(compiled) -> int:
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return -1
+    return (
+        stats.argument_size_in_bytes
+        + stats.output_size_in_bytes
+        + stats.temp_size_in_bytes
+        - stats.alias_size_in_bytes
+    )
+
+
+def _time_ms(compiled, args, reps: int) -> float:
+    """Fastest of `reps` runs after a warm-up: on a shared machine the minimum is the least
+    contaminated by other processes (the median wanders by 2x under load)."""
+    jax.block_until_ready(compiled(*args))  # warm-up (first run allocates)
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.min(times))
+
+
+def bench_one(
+    name: str, impl: str, dtype, reps: int, backward: bool, memory_only: bool, max_mib: int
+):
+    shapes, (value, locations, weights, cotangent) = make_inputs(name, dtype)
+
+    def forward(value, locations, weights):
+        return multi_scale_deformable_attention(value, shapes, locations, weights, impl=impl)
+
+    def forward_backward(value, locations, weights, cotangent):
+        out, pullback = jax.vjp(forward, value, locations, weights)
+        return pullback(cotangent.astype(out.dtype))
+
+    row = {"impl": impl, "shape": name}
+    fwd = jax.jit(forward).lower(value, locations, weights).compile()
+    row["fwd_mem"] = _planned_bytes(fwd)
+    if not memory_only and row["fwd_mem"] <= max_mib * 2**20:
+        row["fwd_ms"] = _time_ms(fwd, (value, locations, weights), reps)
+    if backward:
+        both = jax.jit(forward_backward).lower(value, locations, weights, cotangent).compile()
+        row["bwd_mem"] = _planned_bytes(both)
+        if not memory_only and row["bwd_mem"] <= max_mib * 2**20:
+            row["bwd_ms"] = _time_ms(both, (value, locations, weights, cotangent), reps)
+    return row
+
+
+def _fmt_ms(x) -> str:
+    return "-" if x is None else f"{x:.1f}"
+
+
+def _fmt_mib(x) -> str:
+    return "-" if x is None or x < 0 else f"{x / 2**20:.0f}"
+
+
+def main() -> None:
+    config = flags.FLAGS
+    names = []
+    for entry in config.ops_shapes:
+        if entry not in SHAPES and entry not in GROUPS:
+            raise ValueError(
+                f"--ops_shapes: unknown {entry!r}, expected {tuple(SHAPES)} or {tuple(GROUPS)}"
+            )
+        names.extend(GROUPS.get(entry, (entry,)))
+    for impl in config.ops_impls:
+        if impl not in IMPLS:
+            raise ValueError(f"--ops_impls: unknown {impl!r}, expected one of {IMPLS}")
+    dtype = jnp.dtype(config.ops_dtype)
+    print(
+        f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}), "
+        f"dtype {dtype.name}, times: min of {config.ops_reps} runs after a warm-up"
+    )
+    header = f"{'impl':<14}{'shape':<10}{'fwd ms':>10}{'fwd+bwd ms':>12}"
+    header += f"{'fwd MiB':>10}{'fwd+bwd MiB':>13}"
+    print(header)
+    print("-" * len(header))
+    for name in names:
+        for impl in config.ops_impls:
+            row = bench_one(
+                name,
+                impl,
+                dtype,
+                config.ops_reps,
+                config.ops_backward,
+                config.ops_memory_only,
+                config.ops_max_mib,
+            )
+            print(
+                f"{impl:<14}{name:<10}{_fmt_ms(row.get('fwd_ms')):>10}"
+                f"{_fmt_ms(row.get('bwd_ms')):>12}{_fmt_mib(row.get('fwd_mem')):>10}"
+                f"{_fmt_mib(row.get('bwd_mem')):>13}",
+                flush=True,
+            )
