@@ -1,0 +1,121 @@
+"""Host-side data: synthetic world, nuScenes tables, MCAP, clips, transforms, grain loader.
+
+Every source is random access (`len(source)`, `source[i]` -> frame dict of the DESIGN.md
+contract) and exposes `scene_ids [F]` and `timestamps [F]` (frames grouped by scene, in
+time order) for clip sampling.
+
+- `make_source(config, split)`: the source named by `config.data.source` in
+  {'synthetic', 'nuscenes', 'mcap'}; 'synthetic' generates the dataset under
+  `config.data.root` first when it is missing.
+- `generate_synthetic(root, num_scenes, samples_per_scene, scale, seed, formats)`.
+- `loader.make_train_loader(config, source, *, seed, shard_index, shard_count)`,
+  `loader.make_eval_iterator(config, source, ...)`.
+"""
+
+from __future__ import annotations
+
+import os
+
+import ml_collections
+
+from bevjax.data.common import (
+    ATTRIBUTE_NAMES,
+    CAMERA_NAMES,
+    CLASS_NAMES,
+    DataFormatError,
+)
+
+__all__ = [
+    "ATTRIBUTE_NAMES",
+    "CAMERA_NAMES",
+    "CLASS_NAMES",
+    "DataFormatError",
+    "generate_synthetic",
+    "make_source",
+]
+
+SOURCES = ("synthetic", "nuscenes", "mcap")
+
+
+def generate_synthetic(
+    root: str,
+    num_scenes: int = 10,
+    samples_per_scene: int = 40,
+    scale: float = 0.25,
+    seed: int = 0,
+    formats=("nuscenes", "mcap"),
+    **kwargs,
+) -> dict:
+    """Write a synthetic dataset (see `bevjax.data.synthetic.generate_synthetic`)."""
+    from bevjax.data import synthetic
+
+    return synthetic.generate_synthetic(
+        root, num_scenes, samples_per_scene, scale, seed, formats, **kwargs
+    )
+
+
+def _synthetic_ready(root: str) -> bool:
+    from bevjax.data.synthetic import SYNTHETIC_VERSION
+
+    return os.path.isfile(os.path.join(root, SYNTHETIC_VERSION, "scene.json"))
+
+
+def make_source(config: ml_collections.ConfigDict, split: str | None):
+    """The frame source of `config.data` for `split` ('train', 'val', ... or None = all).
+
+    'synthetic': nuScenes-format tables under `config.data.root` (generated with
+    `config.data.synthetic.*` when missing; an empty root means a directory under
+    ~/.cache/bevjax named after those settings), read by `NuScenesSource`.
+    'nuscenes': `NuScenesSource(root, config.data.version, split, config.data.bev_frame)`.
+    'mcap': `McapSource` over `root` (a file or a directory of per-scene files); the split
+    selects files by scene name through `root/splits.json` when it exists.
+    """
+    data = config.data
+    kind = data.source
+    if kind not in SOURCES:
+        raise ValueError(f"config.data.source must be one of {SOURCES}, got {kind!r}")
+    root = data.root
+    if not root and kind == "synthetic":
+        syn = data.synthetic
+        root = os.path.join(
+            os.path.expanduser("~/.cache/bevjax"),
+            f"synthetic_seed{syn.seed}_{syn.num_scenes}x{syn.samples_per_scene}_scale{syn.scale}",
+        )
+    if not root:
+        raise ValueError("config.data.root is empty: set it to the dataset directory")
+    if kind == "synthetic":
+        from bevjax.data.nuscenes import NuScenesSource
+        from bevjax.data.synthetic import SYNTHETIC_VERSION
+
+        if not _synthetic_ready(root):
+            syn = data.synthetic
+            generate_synthetic(
+                root,
+                syn.num_scenes,
+                syn.samples_per_scene,
+                syn.scale,
+                syn.seed,
+                formats=tuple(syn.formats),
+            )
+        return NuScenesSource(root, SYNTHETIC_VERSION, split, bev_frame=data.bev_frame)
+    if kind == "nuscenes":
+        from bevjax.data.nuscenes import NuScenesSource
+
+        return NuScenesSource(root, data.version, split, bev_frame=data.bev_frame)
+    from bevjax.data import splits as splits_lib
+    from bevjax.data.mcap_io import McapSource
+
+    directory = os.path.join(root, "mcap") if os.path.isdir(os.path.join(root, "mcap")) else root
+    if os.path.isdir(directory):
+        files = sorted(f for f in os.listdir(directory) if f.endswith(".mcap"))
+        names = [f[: -len(".mcap")] for f in files]
+        if split is not None:
+            chosen = set(splits_lib.split_scene_names(root, "mcap", split, names))
+            files = [f for f, n in zip(files, names, strict=True) if n in chosen]
+        paths = [os.path.join(directory, f) for f in files]
+    else:
+        paths = [directory]
+    mcap_frame = "ego" if data.bev_frame == "ego" else "lidar"
+    return McapSource(
+        paths, bev_frame=mcap_frame, allow_truncated=data.get("allow_truncated", False)
+    )

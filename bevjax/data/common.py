@@ -1,0 +1,262 @@
+"""Names, errors and pose arithmetic shared by every data source (numpy only).
+
+Everything here runs in grain worker processes too, so it imports numpy and opencv and
+nothing that pulls in JAX (the pose helpers of `bevjax.geometry` are used by the sources
+while they build their index in the main process).
+
+Conventions (see DESIGN.md, the frame contract):
+- boxes `[M, 9]` = x, y, z (centre), w, l, h, yaw, vx, vy in the BEV frame; the length
+  axis points along (cos yaw, sin yaw);
+- the CAN-bus vector `[18]` (SPEC 2) is filled from the poses of consecutive keyframes of
+  a scene, expressed in the current BEV frame, zeros at a scene's first frame.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+# SPEC 6 class order.
+CLASS_NAMES = (
+    "car",
+    "truck",
+    "construction_vehicle",
+    "bus",
+    "trailer",
+    "barrier",
+    "motorcycle",
+    "bicycle",
+    "pedestrian",
+    "traffic_cone",
+)
+# nuScenes attribute names in the order of the reference pipeline (mmdet3d); a box
+# without an attribute gets -1.
+ATTRIBUTE_NAMES = (
+    "cycle.with_rider",
+    "cycle.without_rider",
+    "pedestrian.moving",
+    "pedestrian.standing",
+    "pedestrian.sitting_lying_down",
+    "vehicle.moving",
+    "vehicle.parked",
+    "vehicle.stopped",
+)
+# The six cameras in nuScenes / BEVFormer order.
+CAMERA_NAMES = (
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_FRONT_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+LIDAR_NAME = "LIDAR_TOP"
+# nuScenes visibility tokens '1'..'4' and their levels (fraction of the box visible over
+# the six cameras).
+VISIBILITY_LEVELS = {1: "v0-40", 2: "v40-60", 3: "v60-80", 4: "v80-100"}
+
+# nuScenes category -> detection class, as the devkit's `category_to_detection_name`;
+# categories not listed (animals, debris, ambulances, ...) are not detection targets.
+CATEGORY_TO_DETECTION = {
+    "movable_object.barrier": "barrier",
+    "vehicle.bicycle": "bicycle",
+    "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus",
+    "vehicle.car": "car",
+    "vehicle.construction": "construction_vehicle",
+    "vehicle.motorcycle": "motorcycle",
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian",
+    "movable_object.trafficcone": "traffic_cone",
+    "vehicle.trailer": "trailer",
+    "vehicle.truck": "truck",
+}
+# The category the synthetic world writes for each detection class.
+DETECTION_TO_CATEGORY = {
+    "car": "vehicle.car",
+    "truck": "vehicle.truck",
+    "construction_vehicle": "vehicle.construction",
+    "bus": "vehicle.bus.rigid",
+    "trailer": "vehicle.trailer",
+    "barrier": "movable_object.barrier",
+    "motorcycle": "vehicle.motorcycle",
+    "bicycle": "vehicle.bicycle",
+    "pedestrian": "human.pedestrian.adult",
+    "traffic_cone": "movable_object.trafficcone",
+}
+
+# The devkit's bound on the time between the two annotations of a velocity estimate.
+MAX_VELOCITY_TIME_DIFF = 1.5
+
+
+class DataFormatError(ValueError):
+    """A data file is missing, corrupt or inconsistent; the message names the file."""
+
+
+# ------------------------------------------------------------------ images
+def decode_jpeg(
+    data: bytes, *, name: str, expected_hw: tuple[int, int] | None = None
+) -> np.ndarray:
+    """JPEG/PNG bytes -> `[H, W, 3] uint8` RGB; `DataFormatError` naming `name` if corrupt.
+
+    libjpeg decodes a truncated JPEG silently (grey bottom rows), so the end-of-image
+    marker is checked explicitly.
+    """
+    if len(data) < 4:
+        raise DataFormatError(f"{name}: image data is empty or truncated ({len(data)} bytes)")
+    is_jpeg = data[:2] == b"\xff\xd8"
+    if is_jpeg and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+        raise DataFormatError(f"{name}: corrupt JPEG (no end-of-image marker; truncated file?)")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DataFormatError(f"{name}: cannot decode image ({len(data)} bytes)")
+    if expected_hw is not None and tuple(image.shape[:2]) != tuple(expected_hw):
+        raise DataFormatError(
+            f"{name}: image is {image.shape[0]}x{image.shape[1]}, calibration says "
+            f"{expected_hw[0]}x{expected_hw[1]}"
+        )
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_image(
+    path: str, *, context: str, expected_hw: tuple[int, int] | None = None
+) -> np.ndarray:
+    """Read an image file as `[H, W, 3] uint8` RGB; errors name the file and `context`."""
+    if not os.path.isfile(path):
+        raise DataFormatError(f"missing image file {path} ({context})")
+    with open(path, "rb") as f:
+        data = f.read()
+    return decode_jpeg(data, name=f"{path} ({context})", expected_hw=expected_hw)
+
+
+def encode_jpeg(image_rgb: np.ndarray, quality: int = 92) -> bytes:
+    """`[H, W, 3] uint8` RGB -> JPEG bytes (4:4:4: colour edges stay at full resolution)."""
+    params = [
+        cv2.IMWRITE_JPEG_QUALITY,
+        quality,
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+    ]
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), params)
+    if not ok:
+        raise RuntimeError("opencv failed to encode a JPEG")
+    return buf.tobytes()
+
+
+# ------------------------------------------------------------------- poses
+def yaw_of(R: np.ndarray) -> np.ndarray:
+    """Heading of the rotated x axis `[...]` from rotations `[..., 3, 3]`."""
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def global_boxes_to_bev(
+    translation: np.ndarray,
+    size_wlh: np.ndarray,
+    rotation: np.ndarray,
+    velocity: np.ndarray,
+    bev2global: np.ndarray,
+) -> np.ndarray:
+    """World-frame boxes -> the contract's `[M, 9]` boxes in the BEV frame (float64).
+
+    Args:
+      translation: `[M, 3]` box centres in the world frame.
+      size_wlh: `[M, 3]` width, length, height.
+      rotation: `[M, 3, 3]` box -> world rotations.
+      velocity: `[M, 3]` world-frame velocities (NaN where unknown).
+      bev2global: `[4, 4]` BEV frame -> world.
+    """
+    R_bev = bev2global[:3, :3]
+    centre = (translation - bev2global[:3, 3]) @ R_bev  # R^T (p - t), row-wise
+    R_box = np.einsum("ji,mjk->mik", R_bev, rotation)  # R_bev^T R_box
+    vel = velocity @ R_bev
+    boxes = np.concatenate([centre, size_wlh, yaw_of(R_box)[:, None], vel[:, :2]], axis=1).reshape(
+        -1, 9
+    )
+    return boxes
+
+
+def devkit_velocity(
+    translations: list[np.ndarray], times: list[float], has_prev: bool, has_next: bool
+) -> np.ndarray:
+    """The devkit's `box_velocity`: `[3]` world velocity from neighbouring annotations.
+
+    `translations` / `times` hold (first, last): the previous annotation (or the current
+    one when there is none) and the next (or the current). A centred difference may span
+    up to 2 x 1.5 s, a one-sided one 1.5 s; NaN beyond that or without neighbours.
+    """
+    if not has_prev and not has_next:
+        return np.full(3, np.nan)
+    first, last = translations
+    dt = times[1] - times[0]
+    limit = MAX_VELOCITY_TIME_DIFF * (2.0 if (has_prev and has_next) else 1.0)
+    if dt > limit or dt <= 0:
+        return np.full(3, np.nan)
+    return (np.asarray(last, np.float64) - np.asarray(first, np.float64)) / dt
+
+
+def _quat_from_matrix_np(R: np.ndarray) -> np.ndarray:
+    """`[3, 3]` -> (w, x, y, z), w >= 0 (a local copy so workers never import geometry)."""
+    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
+    y = np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
+    z = np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(x, R[2, 1] - R[1, 2])
+    y = np.copysign(y, R[0, 2] - R[2, 0])
+    z = np.copysign(z, R[1, 0] - R[0, 1])
+    q = np.array([w, x, y, z])
+    return q / np.linalg.norm(q)
+
+
+def can_bus_vectors(
+    bev2global: np.ndarray, timestamps: np.ndarray, scene_ids: np.ndarray
+) -> np.ndarray:
+    """The 18-value CAN-bus vector of every keyframe, from its poses (SPEC 2).
+
+    Frames must be grouped by scene and in time order. For frame f with previous
+    keyframe p of the same scene, in the current BEV frame:
+      [0:3]   translation delta: R_f^T (t_f - t_p), the motion since p;
+      [3:7]   relative rotation R_p^T R_f as a quaternion (w, x, y, z);
+      [7:10]  acceleration: (v_f - v_p) / dt, velocities rotated into frame f;
+      [10:13] rotation rate: (0, 0, relative yaw / dt) (planar estimate);
+      [13:16] velocity: translation delta / dt;
+      [16:18] relative yaw (rad, deg): yaw_f - yaw_p wrapped to [-pi, pi).
+    A scene's first frame is all zeros (the acceleration of its second frame too, as there
+    is no earlier velocity).
+
+    Args:
+      bev2global: `[F, 4, 4]`; timestamps: `[F]` seconds; scene_ids: `[F]`.
+    Returns:
+      `[F, 18] float32`.
+    """
+    num = len(timestamps)
+    out = np.zeros((num, 18), np.float64)
+    velocity_world = np.zeros((num, 3))
+    for f in range(1, num):
+        if scene_ids[f] != scene_ids[f - 1]:
+            continue
+        dt = float(timestamps[f] - timestamps[f - 1])
+        R_f, R_p = bev2global[f, :3, :3], bev2global[f - 1, :3, :3]
+        delta_world = bev2global[f, :3, 3] - bev2global[f - 1, :3, 3]
+        delta = R_f.T @ delta_world
+        R_rel = R_p.T @ R_f
+        yaw_rel = float(wrap_angle(yaw_of(R_rel)))
+        out[f, 0:3] = delta
+        out[f, 3:7] = _quat_from_matrix_np(R_rel)
+        if dt > 0:
+            velocity_world[f] = delta_world / dt
+            out[f, 13:16] = delta / dt
+            out[f, 10:13] = (0.0, 0.0, yaw_rel / dt)
+            if f >= 2 and scene_ids[f - 2] == scene_ids[f]:
+                out[f, 7:10] = R_f.T @ (velocity_world[f] - velocity_world[f - 1]) / dt
+        out[f, 16] = yaw_rel
+        out[f, 17] = np.degrees(yaw_rel)
+    return out.astype(np.float32)

@@ -1,0 +1,892 @@
+"""MCAP (protobuf foxglove schemas, SPEC 7 layout): a frame source and writers.
+
+Layout read and written (the public nuScenes-to-MCAP converter's):
+  /CAM_*/image_rect_compressed  foxglove.CompressedImage (jpeg); `timestamp` is each
+                                camera's own time (the six images of a keyframe may share
+                                a log time)
+  /CAM_*/camera_info            foxglove.CameraCalibration (K, P, R row-major, D, model)
+  /tf                           foxglove.FrameTransform: map -> base_link (ego pose, over
+                                time), base_link -> CAM_* / LIDAR_TOP (calibration)
+  /markers/annotations          foxglove.SceneUpdate: one entity per box (id = instance),
+                                a cube in frame 'map' (size x = length, y = width)
+Topics and frame ids may be upper- or lower-case (newer files). Chunks may be zstd or lz4.
+
+`McapSource(paths)` finds the keyframes (the log times of /markers/annotations, with each
+camera's image nearest in time; without annotations, groups of six images within
+0.1 s), interpolates the ego pose at
+every camera's own timestamp (linear translation, slerp rotation) and builds `lidar2img`
+exactly as `NuScenesSource` does, so both give the same frames for the same data.
+Cameras with distortion are rectified to their K in `[i]` (maps precomputed once with
+`geometry.project_camera` in the main process).
+
+Errors: truncated or corrupt files, missing calibration, unknown encodings raise
+`McapFormatError` naming the file, the topic and the log time. With
+`allow_truncated=True` the intact keyframes before a truncation are kept and
+`frames_lost` says how many were lost (exact when the file carries the 'bevjax'
+metadata record with the keyframe count, else the incomplete keyframes seen).
+"""
+
+from __future__ import annotations
+
+import glob
+import math
+import os
+import re
+from collections.abc import Sequence
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from bevjax.data.common import (
+    ATTRIBUTE_NAMES,
+    CAMERA_NAMES,
+    CATEGORY_TO_DETECTION,
+    CLASS_NAMES,
+    DETECTION_TO_CATEGORY,
+    LIDAR_NAME,
+    DataFormatError,
+    can_bus_vectors,
+    decode_jpeg,
+    devkit_velocity,
+    global_boxes_to_bev,
+)
+
+IMAGE_TOPIC = re.compile(r"^/(cam_[a-z_]+)/image_rect_compressed$", re.IGNORECASE)
+INFO_TOPIC = re.compile(r"^/(cam_[a-z_]+)/camera_info$", re.IGNORECASE)
+TF_TOPIC = "/tf"
+ANNOTATION_TOPIC = "/markers/annotations"
+DETECTION_TOPIC = "/bevformer/detections"
+KEYFRAME_GROUP_WINDOW_NS = 100_000_000  # images of one keyframe lie within 0.1 s
+MAX_POSE_EXTRAPOLATION_S = 0.5
+# Detection cube colours by class (RGBA in [0, 1]).
+CLASS_RGBA = {
+    "car": (0.1, 0.3, 0.9, 0.5),
+    "truck": (1.0, 0.6, 0.1, 0.5),
+    "construction_vehicle": (0.9, 0.85, 0.1, 0.5),
+    "bus": (0.8, 0.1, 0.15, 0.5),
+    "trailer": (0.5, 0.3, 0.15, 0.5),
+    "barrier": (0.1, 0.8, 0.8, 0.5),
+    "motorcycle": (0.6, 0.15, 0.7, 0.5),
+    "bicycle": (0.1, 0.8, 0.3, 0.5),
+    "pedestrian": (1.0, 0.55, 0.7, 0.5),
+    "traffic_cone": (1.0, 0.2, 0.0, 0.5),
+}
+
+
+class McapFormatError(DataFormatError):
+    """An MCAP file is truncated, corrupt or incomplete; names file, topic and log time."""
+
+    def __init__(self, path: str, topic: str | None, log_time: int | None, what: str):
+        self.path, self.topic, self.log_time = path, topic, log_time
+        when = "(none)" if log_time is None else str(log_time)
+        where = f"topic {topic or '(none)'}, log time {when} ns"
+        super().__init__(f"{path}: {what} ({where})")
+
+
+# ------------------------------------------------------------------ helpers
+def _stamp_ns(stamp: Timestamp) -> int:
+    return int(stamp.seconds) * 1_000_000_000 + int(stamp.nanos)
+
+
+def _to_stamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=int(ns // 1_000_000_000), nanos=int(ns % 1_000_000_000))
+
+
+def _quat_xyzw_to_matrix(q) -> np.ndarray:
+    from bevjax import geometry
+
+    return geometry.quat_to_matrix(np.array([q.w, q.x, q.y, q.z], np.float64))
+
+
+def _transform_of(msg) -> np.ndarray:
+    from bevjax import geometry
+
+    t = msg.translation
+    return geometry.make_transform(_quat_xyzw_to_matrix(msg.rotation), np.array([t.x, t.y, t.z]))
+
+
+def _quaternion_msg(R: np.ndarray) -> Quaternion:
+    from bevjax import geometry
+
+    w, x, y, z = geometry.matrix_to_quat(R)
+    return Quaternion(x=x, y=y, z=z, w=w)
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (w, x, y, z), shortest arc."""
+    dot = float(q0 @ q1)
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + a * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = math.acos(min(1.0, dot))
+    return (math.sin((1 - a) * theta) * q0 + math.sin(a * theta) * q1) / math.sin(theta)
+
+
+def interpolate_pose(times_ns: np.ndarray, poses: np.ndarray, t_ns: int) -> np.ndarray:
+    """Pose `[4, 4]` at `t_ns` from sorted samples (`times_ns [P]`, `poses [P, 4, 4]`).
+
+    Linear in translation, slerp in rotation; clamped to the end poses outside the range.
+    """
+    from bevjax import geometry
+
+    i = int(np.searchsorted(times_ns, t_ns))
+    if i == 0 or i == len(times_ns):
+        return poses[0 if i == 0 else -1].copy()
+    t0, t1 = times_ns[i - 1], times_ns[i]
+    a = 0.0 if t1 == t0 else (t_ns - t0) / (t1 - t0)
+    if a == 0.0:
+        return poses[i - 1].copy()
+    q0 = geometry.matrix_to_quat(poses[i - 1, :3, :3])
+    q1 = geometry.matrix_to_quat(poses[i, :3, :3])
+    R = geometry.quat_to_matrix(_slerp(q0, q1, a))
+    t = (1 - a) * poses[i - 1, :3, 3] + a * poses[i, :3, 3]
+    return geometry.make_transform(R, t)
+
+
+def _camera_name(raw: str) -> str:
+    return raw.upper()
+
+
+# ------------------------------------------------------------------ reading
+def _has_chunk_index(path: str) -> bool:
+    """Whether the file has a summary with chunk indexes (so messages can be read by time)."""
+    from mcap.reader import SeekingReader
+
+    try:
+        with open(path, "rb") as f:
+            summary = SeekingReader(f).get_summary()
+        return summary is not None and len(summary.chunk_indexes) > 0
+    except Exception:  # truncated or corrupt: no usable summary
+        return False
+
+
+class _FileScan:
+    """Everything of one MCAP file but the image bytes (kept only when no index exists).
+
+    `images[cam]` holds (log time, camera timestamp, payload): the JPEG bytes, or, for an
+    indexed file, the topic name (the bytes are read again in `McapSource[i]`).
+    """
+
+    def __init__(self, path: str, allow_truncated: bool, cameras: Sequence[str]):
+        from mcap.records import Channel, Message, Metadata, Schema
+        from mcap.stream_reader import StreamReader
+
+        self.path = path
+        self.lazy = _has_chunk_index(path)
+        self.images: dict[str, list[tuple[int, int, bytes | str]]] = {c: [] for c in cameras}
+        self.calibration: dict[str, tuple[int, CameraCalibration]] = {}
+        self.static_tf: dict[str, np.ndarray] = {}
+        self.ego_times: list[int] = []
+        self.ego_poses: list[np.ndarray] = []
+        self.annotations: dict[int, list] = {}
+        self.expected_keyframes: int | None = None
+        self.truncated_error: str | None = None
+        last_topic, last_time = None, None
+        cameras = set(cameras)
+        with open(path, "rb") as f:
+            schemas: dict[int, Schema] = {}
+            channels: dict[int, Channel] = {}
+            try:
+                for record in StreamReader(f, validate_crcs=True).records:
+                    if isinstance(record, Metadata) and record.name == "bevjax":
+                        self.expected_keyframes = int(record.metadata.get("keyframes", "0")) or None
+                    elif isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        channels[record.id] = record
+                    elif isinstance(record, Message):
+                        channel = channels.get(record.channel_id)
+                        if channel is None:
+                            raise McapFormatError(
+                                path,
+                                None,
+                                record.log_time,
+                                f"message on unknown channel {record.channel_id}",
+                            )
+                        schema = schemas.get(channel.schema_id)
+                        last_topic, last_time = channel.topic, record.log_time
+                        self._message(channel.topic, schema, record, cameras)
+            except McapFormatError:
+                raise
+            except Exception as e:  # mcap, zstd, lz4, struct or protobuf errors mid-file
+                where = "after this message" if last_topic else "before the first message"
+                what = f"truncated or corrupt {where}: {type(e).__name__}: {e}"
+                if not allow_truncated:
+                    raise McapFormatError(path, last_topic, last_time, what) from e
+                self.truncated_error = f"{what} (topic {last_topic}, log time {last_time} ns)"
+
+    def _message(self, topic: str, schema, record, cameras: set[str]) -> None:
+        path, log_time = self.path, record.log_time
+
+        def parse(cls):
+            if (
+                schema is None
+                or schema.encoding != "protobuf"
+                or schema.name != cls.DESCRIPTOR.full_name
+            ):
+                got = None if schema is None else f"{schema.encoding}:{schema.name}"
+                raise McapFormatError(
+                    path,
+                    topic,
+                    log_time,
+                    f"unknown encoding {got}; expected protobuf {cls.DESCRIPTOR.full_name}",
+                )
+            msg = cls()
+            try:
+                msg.ParseFromString(record.data)
+            except Exception as e:
+                raise McapFormatError(
+                    path, topic, log_time, f"corrupt {cls.DESCRIPTOR.full_name}"
+                ) from e
+            return msg
+
+        m = IMAGE_TOPIC.match(topic)
+        if m and _camera_name(m.group(1)) in cameras:
+            msg = parse(CompressedImage)
+            if msg.format.lower() not in ("jpeg", "jpg", "png"):
+                raise McapFormatError(path, topic, log_time, f"unknown image format {msg.format!r}")
+            stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else log_time
+            payload = topic if self.lazy else bytes(msg.data)
+            self.images[_camera_name(m.group(1))].append((log_time, stamp, payload))
+            return
+        m = INFO_TOPIC.match(topic)
+        if m and _camera_name(m.group(1)) in cameras:
+            self.calibration.setdefault(
+                _camera_name(m.group(1)), (log_time, parse(CameraCalibration))
+            )
+            return
+        if topic.lower() == TF_TOPIC:
+            msg = parse(FrameTransform)
+            parent, child = msg.parent_frame_id.lower(), msg.child_frame_id
+            if parent == "map" and child.lower() == "base_link":
+                stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else log_time
+                self.ego_times.append(stamp)
+                self.ego_poses.append(_transform_of(msg))
+            elif parent == "base_link":
+                self.static_tf.setdefault(child.upper(), _transform_of(msg))
+            return
+        if topic.lower() == ANNOTATION_TOPIC:
+            self.annotations.setdefault(log_time, []).append(parse(SceneUpdate))
+
+
+class McapSource:
+    """Random-access keyframes from MCAP files (one scene per file): `len`, `[i]`.
+
+    Args:
+      paths: a file, a directory (all `*.mcap` in it, sorted) or a list of files; the
+        file's position is its `scene_id`.
+      bev_frame: 'ego' (base_link at the keyframe time) or 'lidar' (needs base_link ->
+        LIDAR_TOP on /tf).
+      allow_truncated: keep the intact keyframes before a truncation (see module doc).
+      cameras: camera names (upper case) in the order of the frame's camera axis.
+    """
+
+    def __init__(
+        self,
+        paths: str | Sequence[str],
+        bev_frame: str = "ego",
+        allow_truncated: bool = False,
+        cameras: Sequence[str] = CAMERA_NAMES,
+    ):
+        if bev_frame not in ("ego", "lidar"):
+            raise ValueError(f"bev_frame must be 'ego' or 'lidar', got {bev_frame!r}")
+        if isinstance(paths, (str, os.PathLike)):
+            paths = (
+                sorted(glob.glob(os.path.join(paths, "*.mcap")))
+                if os.path.isdir(paths)
+                else [paths]
+            )
+        if not paths:
+            raise DataFormatError("McapSource: no MCAP files given (or none in the directory)")
+        self.paths = [str(p) for p in paths]
+        self.cameras = tuple(cameras)
+        self.bev_frame = bev_frame
+        self.frames_lost = 0
+        self.truncation_errors: dict[str, str] = {}
+        self._frames: list[dict] = []
+        self._rectify: dict[tuple[int, int], np.ndarray] = {}
+        for scene_id, path in enumerate(self.paths):
+            if not os.path.isfile(path):
+                raise DataFormatError(f"missing MCAP file {path}")
+            self._frames.extend(self._index_file(scene_id, path, allow_truncated))
+        if self._frames:
+            can_bus = can_bus_vectors(
+                np.stack([f["bev2global"] for f in self._frames]),
+                np.asarray([f["timestamp"] for f in self._frames]),
+                np.asarray([f["scene_id"] for f in self._frames]),
+            )
+            for f, c in zip(self._frames, can_bus, strict=True):
+                f["can_bus"] = c
+        self.scene_ids = np.asarray([f["scene_id"] for f in self._frames], np.int32)
+        self.timestamps = np.asarray([f["timestamp"] for f in self._frames], np.float64)
+        self.sample_tokens = [f["sample_token"] for f in self._frames]
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def _index_file(self, scene_id: int, path: str, allow_truncated: bool) -> list[dict]:
+        from bevjax import geometry
+
+        scan = _FileScan(path, allow_truncated, self.cameras)
+        if scan.truncated_error:
+            self.truncation_errors[path] = scan.truncated_error
+        if scan.annotations:
+            groups, incomplete = _keyframes_at(sorted(scan.annotations), scan.images, self.cameras)
+        else:
+            groups, incomplete = _group_keyframes(scan.images, self.cameras)
+        if scan.truncated_error:
+            lost = (
+                incomplete
+                if scan.expected_keyframes is None
+                else scan.expected_keyframes - len(groups)
+            )
+            self.frames_lost += max(0, lost)
+        if not groups:
+            return []
+        for cam in self.cameras:
+            if cam not in scan.calibration:
+                raise McapFormatError(
+                    path, f"/{cam}/camera_info", None, f"missing calibration of {cam}"
+                )
+            if cam not in scan.static_tf:
+                raise McapFormatError(path, TF_TOPIC, None, f"missing transform base_link -> {cam}")
+        if not scan.ego_times:
+            raise McapFormatError(path, TF_TOPIC, None, "no ego pose (map -> base_link) transforms")
+        if self.bev_frame == "lidar" and LIDAR_NAME not in scan.static_tf:
+            raise McapFormatError(
+                path, TF_TOPIC, None, f"missing transform base_link -> {LIDAR_NAME}"
+            )
+        order = np.argsort(scan.ego_times, kind="stable")
+        ego_times = np.asarray(scan.ego_times, np.int64)[order]
+        ego_poses = np.stack(scan.ego_poses)[order]
+
+        def ego_pose(t_ns: int, topic: str) -> np.ndarray:
+            if (
+                t_ns < ego_times[0] - MAX_POSE_EXTRAPOLATION_S * 1e9
+                or t_ns > ego_times[-1] + MAX_POSE_EXTRAPOLATION_S * 1e9
+            ):
+                raise McapFormatError(path, topic, t_ns, "no ego pose on /tf near this time")
+            return interpolate_pose(ego_times, ego_poses, t_ns)
+
+        intrinsics = []
+        for c, cam in enumerate(self.cameras):
+            info_time, info = scan.calibration[cam]
+            if len(info.K) != 9:
+                raise McapFormatError(
+                    path,
+                    f"/{cam}/camera_info",
+                    info_time,
+                    f"K has {len(info.K)} values, expected 9",
+                )
+            K = np.asarray(info.K, np.float64).reshape(3, 3)
+            intrinsics.append(K)
+            model = info.distortion_model or "pinhole"
+            D = np.asarray(info.D, np.float64)
+            if model not in ("pinhole", "") and np.any(D != 0):
+                self._rectify[(scene_id, c)] = _rectification_map(
+                    K, D, model, (info.height, info.width)
+                )
+        lidar2ego = scan.static_tf.get(LIDAR_NAME, np.eye(4))
+
+        # Ground truth: entities per keyframe; velocities from each instance's neighbours.
+        boxes_at: dict[int, list[dict]] = {}
+        tracks: dict[str, list[tuple[int, np.ndarray]]] = {}
+        for g in groups:
+            boxes = []
+            for update in scan.annotations.get(g["log_time"], []):
+                for entity in update.entities:
+                    boxes.extend(_entity_boxes(entity))
+            boxes_at[g["log_time"]] = boxes
+            for b in boxes:
+                tracks.setdefault(b["instance"], []).append((g["log_time"], b["translation"]))
+        instance_ids = {name: i for i, name in enumerate(tracks)}
+
+        frames = []
+        first_time = groups[0]["log_time"]
+        for g in groups:
+            t_key = g["log_time"]
+            ego2global_key = ego_pose(t_key, TF_TOPIC)
+            bev2global = ego2global_key @ lidar2ego if self.bev_frame == "lidar" else ego2global_key
+            global2bev = geometry.invert_transform(bev2global)
+            lidar2img = []
+            for c, cam in enumerate(self.cameras):
+                stamp = g["stamps"][cam]
+                cam2bev = (
+                    global2bev
+                    @ ego_pose(stamp, f"/{cam}/image_rect_compressed")
+                    @ scan.static_tf[cam]
+                )
+                lidar2img.append(geometry.lidar2img_from_calibration(intrinsics[c], cam2bev))
+            boxes = boxes_at[t_key]
+            m = len(boxes)
+            velocity = np.zeros((m, 3))
+            for k, b in enumerate(boxes):
+                track = tracks[b["instance"]]
+                j = next(i for i, (t, _) in enumerate(track) if t == t_key)
+                first = track[j - 1] if j > 0 else track[j]
+                last = track[j + 1] if j + 1 < len(track) else track[j]
+                velocity[k] = devkit_velocity(
+                    [first[1], last[1]],
+                    [first[0] * 1e-9, last[0] * 1e-9],
+                    j > 0,
+                    j + 1 < len(track),
+                )
+            gt = global_boxes_to_bev(
+                np.asarray([b["translation"] for b in boxes]).reshape(m, 3),
+                np.asarray([b["size_wlh"] for b in boxes]).reshape(m, 3),
+                np.asarray([b["rotation"] for b in boxes]).reshape(m, 3, 3),
+                velocity,
+                bev2global,
+            )
+            token = next((b["sample_token"] for b in boxes if b["sample_token"]), None)
+            frames.append(
+                {
+                    "lidar2img": np.stack(lidar2img).astype(np.float32),
+                    "bev2global": bev2global,
+                    "timestamp": np.float64((t_key - first_time) * 1e-9),
+                    "scene_id": np.int32(scene_id),
+                    "sample_token": token or f"{os.path.basename(path)}@{t_key}",
+                    "ego_translation": ego2global_key[:3, 3].copy(),
+                    "log_time_ns": np.int64(t_key),
+                    "gt_boxes": gt.astype(np.float32),
+                    "gt_labels": np.asarray([b["label"] for b in boxes], np.int32).reshape(m),
+                    "gt_attrs": np.asarray([b["attribute"] for b in boxes], np.int32).reshape(m),
+                    "gt_visibility": np.asarray([b["visibility"] for b in boxes], np.int32).reshape(
+                        m
+                    ),
+                    "gt_num_pts": np.asarray([b["num_pts"] for b in boxes], np.int32).reshape(m),
+                    "gt_instance": np.asarray(
+                        [instance_ids[b["instance"]] for b in boxes], np.int32
+                    ).reshape(m),
+                    "_path": path,
+                    "_images": g["images"],
+                    "_image_hw": [
+                        (scan.calibration[c][1].height, scan.calibration[c][1].width)
+                        for c in self.cameras
+                    ],
+                }
+            )
+        return frames
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self._frames):
+            raise IndexError(f"frame index {index} out of range [0, {len(self._frames)})")
+        meta = self._frames[index]
+        payloads = meta["_images"]
+        if any(isinstance(p, str) for _, _, p in payloads.values()):
+            payloads = _read_images(meta["_path"], payloads)
+        images = []
+        for c, cam in enumerate(self.cameras):
+            log_time, _, data = payloads[cam]
+            hw = meta["_image_hw"][c]
+            name = f"{meta['_path']} (topic /{cam}/image_rect_compressed, log time {log_time} ns)"
+            try:
+                image = decode_jpeg(data, name=name, expected_hw=hw if all(hw) else None)
+            except DataFormatError as e:
+                raise McapFormatError(
+                    meta["_path"], f"/{cam}/image_rect_compressed", log_time, str(e)
+                ) from e
+            remap = self._rectify.get((int(meta["scene_id"]), c))
+            if remap is not None:
+                import cv2
+
+                image = cv2.remap(image, remap[..., 0], remap[..., 1], cv2.INTER_LINEAR)
+            images.append(image)
+        frame = {k: v for k, v in meta.items() if not k.startswith("_")}
+        frame["images"] = np.stack(images)
+        return frame
+
+
+def _read_images(path: str, wanted: dict) -> dict:
+    """Re-read the images of one keyframe from an indexed file.
+
+    `wanted[cam] = (log time, camera timestamp, topic)` -> `(log time, timestamp, bytes)`.
+    """
+    from mcap.reader import SeekingReader
+
+    targets = {(topic, lt, st): cam for cam, (lt, st, topic) in wanted.items()}
+    start = min(lt for lt, _, _ in wanted.values())
+    end = max(lt for lt, _, _ in wanted.values()) + 1
+    found = {}
+    with open(path, "rb") as f:
+        try:
+            messages = SeekingReader(f).iter_messages(
+                topics=sorted({t for _, _, t in wanted.values()}),
+                starting_at=start,
+                ending_before=end,
+            )
+            for _, channel, message in messages:
+                msg = CompressedImage()
+                msg.ParseFromString(message.data)
+                stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else message.log_time
+                cam = targets.get((channel.topic, message.log_time, stamp))
+                if cam is not None:
+                    found[cam] = (message.log_time, stamp, bytes(msg.data))
+        except Exception as e:
+            raise McapFormatError(path, None, start, f"cannot re-read keyframe images: {e}") from e
+    for cam, (lt, _, topic) in wanted.items():
+        if cam not in found:
+            raise McapFormatError(path, topic, lt, "image message not found when re-reading")
+    return found
+
+
+def _keyframes_at(
+    times: Sequence[int], images: dict, cameras: Sequence[str]
+) -> tuple[list[dict], int]:
+    """Keyframes at the annotation times: per camera the image whose own timestamp is
+    nearest (within 0.1 s). Files with 12 Hz sweeps have annotations only at keyframes.
+
+    Returns (complete keyframes in time order, number of annotation times lacking a camera).
+    """
+    stamps = {cam: np.asarray([s for _, s, _ in images[cam]], np.int64) for cam in cameras}
+    groups, incomplete = [], 0
+    for t in times:
+        group = {"log_time": int(t), "stamps": {}, "images": {}}
+        for cam in cameras:
+            if len(stamps[cam]) == 0:
+                break
+            k = int(np.argmin(np.abs(stamps[cam] - t)))
+            if abs(int(stamps[cam][k]) - t) > KEYFRAME_GROUP_WINDOW_NS:
+                break
+            group["stamps"][cam] = int(stamps[cam][k])
+            group["images"][cam] = images[cam][k]
+        if len(group["stamps"]) == len(cameras):
+            groups.append(group)
+        else:
+            incomplete += 1
+    return groups, incomplete
+
+
+def _group_keyframes(images: dict, cameras: Sequence[str]) -> tuple[list[dict], int]:
+    """Group camera images into keyframes (one per camera, log times within 0.1 s).
+
+    Returns (complete groups in time order, number of incomplete groups).
+    """
+    events = sorted((lt, cam, stamp, data) for cam in cameras for lt, stamp, data in images[cam])
+    groups, incomplete, current = [], 0, None
+    for log_time, cam, stamp, data in events:
+        if current is not None and (
+            cam in current["stamps"] or log_time - current["log_time"] > KEYFRAME_GROUP_WINDOW_NS
+        ):
+            if len(current["stamps"]) == len(cameras):
+                groups.append(current)
+            else:
+                incomplete += 1
+            current = None
+        if current is None:
+            current = {"log_time": log_time, "stamps": {}, "images": {}}
+        current["stamps"][cam] = stamp
+        current["images"][cam] = (log_time, stamp, data)
+    if current is not None:
+        if len(current["stamps"]) == len(cameras):
+            groups.append(current)
+        else:
+            incomplete += 1
+    return groups, incomplete
+
+
+def _entity_boxes(entity: SceneEntity) -> list[dict]:
+    meta = {kv.key: kv.value for kv in entity.metadata}
+    name = meta.get("detection_name") or CATEGORY_TO_DETECTION.get(meta.get("category", ""))
+    if name not in CLASS_NAMES:
+        return []
+    attr = meta.get("attribute", "")
+    out = []
+    for cube in entity.cubes:
+        p, s = cube.pose.position, cube.size
+        out.append(
+            {
+                "instance": entity.id,
+                "label": CLASS_NAMES.index(name),
+                "translation": np.array([p.x, p.y, p.z], np.float64),
+                "size_wlh": np.array([s.y, s.x, s.z], np.float64),
+                "rotation": _quat_xyzw_to_matrix(cube.pose.orientation),
+                "attribute": ATTRIBUTE_NAMES.index(attr) if attr in ATTRIBUTE_NAMES else -1,
+                "visibility": int(meta.get("visibility", "0") or 0),
+                "num_pts": int(meta.get("num_lidar_pts", "0") or 0)
+                + int(meta.get("num_radar_pts", "0") or 0),
+                "sample_token": meta.get("sample_token", ""),
+            }
+        )
+    return out
+
+
+def _rectification_map(K: np.ndarray, D: np.ndarray, model: str, hw: tuple[int, int]) -> np.ndarray:
+    """`[H, W, 2] float32` source pixel of every pixel of the rectified (pinhole K) image."""
+    import jax
+
+    from bevjax import geometry
+
+    h, w = hw
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([u.ravel(), v.ravel(), np.ones(h * w)], -1) @ np.linalg.inv(K).T
+    pixels, _ = jax.jit(geometry.project_camera, static_argnums=3)(rays, K, D, model)
+    return np.asarray(pixels, np.float32).reshape(h, w, 2)
+
+
+# ------------------------------------------------------------------ writing
+class _RawWriter:
+    """An mcap Writer with protobuf schemas and channels registered on first use."""
+
+    def __init__(self, path: str, chunk_size: int = 256 * 1024):
+        from mcap.writer import CompressionType, Writer
+
+        self._file = open(path, "wb")  # noqa: SIM115
+        self.writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library="bevjax")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+
+    def write(self, topic: str, message, log_time: int) -> None:
+        from mcap_protobuf.schema import register_schema
+
+        name = type(message).DESCRIPTOR.full_name
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = register_schema(self.writer, type(message))
+            self._channels[topic] = self.writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=self._schemas[name]
+            )
+        self.writer.add_message(
+            channel_id=self._channels[topic],
+            log_time=int(log_time),
+            data=message.SerializeToString(),
+            publish_time=int(log_time),
+        )
+
+    def close(self) -> None:
+        self.writer.finish()
+        self._file.close()
+
+
+def _pose_msg(T: np.ndarray) -> Pose:
+    t = T[:3, 3]
+    return Pose(position=Vector3(x=t[0], y=t[1], z=t[2]), orientation=_quaternion_msg(T[:3, :3]))
+
+
+def _frame_transform(parent: str, child: str, T: np.ndarray, stamp_ns: int) -> FrameTransform:
+    t = T[:3, 3]
+    return FrameTransform(
+        timestamp=_to_stamp(stamp_ns),
+        parent_frame_id=parent,
+        child_frame_id=child,
+        translation=Vector3(x=t[0], y=t[1], z=t[2]),
+        rotation=_quaternion_msg(T[:3, :3]),
+    )
+
+
+class SceneMcapWriter:
+    """Writes one synthetic scene as an MCAP file in the SPEC 7 layout (zstd chunks)."""
+
+    def __init__(
+        self,
+        path: str,
+        scene,
+        num_samples: int,
+        lower_case: bool = False,
+        chunk_size: int = 256 * 1024,
+    ):
+        self.scene = scene
+        self.raw = _RawWriter(path, chunk_size)
+        self.case = str.lower if lower_case else (lambda s: s)
+        self.raw.writer.add_metadata("bevjax", {"scene": scene.name, "keyframes": str(num_samples)})
+        t0 = scene.start_time_us * 1000
+        rig = scene.rig
+        for c, cam in enumerate(CAMERA_NAMES):
+            self.raw.write(
+                TF_TOPIC, _frame_transform("base_link", self.case(cam), rig["cam2ego"][c], t0), t0
+            )
+        self.raw.write(
+            TF_TOPIC, _frame_transform("base_link", self.case(LIDAR_NAME), scene.lidar2ego, t0), t0
+        )
+
+    def write_sample(self, k: int, rendered, jpegs: Sequence[bytes]) -> None:
+        from bevjax import geometry
+        from bevjax.data.nuscenes import _token
+
+        scene, rig, case = self.scene, self.scene.rig, self.case
+        t_key = rendered.lidar_time_us * 1000
+        self.raw.write(
+            TF_TOPIC, _frame_transform("map", "base_link", rendered.lidar_ego2global, t_key), t_key
+        )
+        h, w = rig["image_hw"]
+        for c, cam in enumerate(CAMERA_NAMES):
+            t_cam = rendered.camera_times_us[c] * 1000
+            self.raw.write(
+                TF_TOPIC,
+                _frame_transform("map", "base_link", rendered.camera_ego2global[c], t_cam),
+                t_cam,
+            )
+            K = rig["K"][c]
+            P = np.concatenate([K, np.zeros((3, 1))], axis=1)
+            info = CameraCalibration(
+                timestamp=_to_stamp(t_cam),
+                frame_id=case(cam),
+                width=w,
+                height=h,
+                distortion_model=rig.get("model", "pinhole"),
+                D=list(rig.get("D", ())),
+                K=K.ravel().tolist(),
+                R=np.eye(3).ravel().tolist(),
+                P=P.ravel().tolist(),
+            )
+            self.raw.write(f"/{case(cam)}/camera_info", info, t_key)
+            image = CompressedImage(
+                timestamp=_to_stamp(t_cam), frame_id=case(cam), data=jpegs[c], format="jpeg"
+            )
+            self.raw.write(f"/{case(cam)}/image_rect_compressed", image, t_key)
+        sample_token = _token(scene.seed, scene.name, "sample", k)
+        update = SceneUpdate()
+        for m in range(len(rendered.instance)):
+            name = CLASS_NAMES[int(rendered.label[m])]
+            attr = int(rendered.attribute[m])
+            R = geometry.quat_to_matrix(geometry.yaw_to_quat(float(rendered.yaw[m])))
+            T = geometry.make_transform(R, rendered.translation[m])
+            wlh = rendered.size_wlh[m]
+            rgba = CLASS_RGBA[name]
+            entity = SceneEntity(
+                timestamp=_to_stamp(t_key),
+                frame_id="map",
+                id=_token(scene.seed, scene.name, "instance", int(rendered.instance[m])),
+                metadata=[
+                    KeyValuePair(key="category", value=DETECTION_TO_CATEGORY[name]),
+                    KeyValuePair(key="attribute", value=ATTRIBUTE_NAMES[attr] if attr >= 0 else ""),
+                    KeyValuePair(key="visibility", value=str(int(rendered.visibility[m]))),
+                    KeyValuePair(key="num_lidar_pts", value=str(int(rendered.num_lidar_pts[m]))),
+                    KeyValuePair(key="num_radar_pts", value=str(int(rendered.num_radar_pts[m]))),
+                    KeyValuePair(key="sample_token", value=sample_token),
+                ],
+                cubes=[
+                    CubePrimitive(
+                        pose=_pose_msg(T),
+                        size=Vector3(x=wlh[1], y=wlh[0], z=wlh[2]),
+                        color=Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
+                    )
+                ],
+            )
+            update.entities.append(entity)
+        self.raw.write(ANNOTATION_TOPIC, update, t_key)
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+class McapDetectionWriter:
+    """Writes detections as foxglove.SceneUpdate on /bevformer/detections.
+
+    One SceneEntity per frame (frame 'map', id 'detections'): a CubePrimitive per box
+    (centre pose, size x = length, colour by class), a TextPrimitive label per box
+    ("car 0.87"), and metadata 'classes' / 'scores' (comma-separated, box order).
+
+    Args:
+      path: output file.
+      copy_from: an input MCAP whose messages are copied first (so a viewer shows the
+        detections over the camera streams).
+    """
+
+    def __init__(self, path: str, copy_from: str | None = None, topic: str = DETECTION_TOPIC):
+        self.topic = topic
+        self.raw = _RawWriter(path)
+        if copy_from is not None:
+            self._copy(copy_from)
+
+    def _copy(self, source: str) -> None:
+        from mcap.reader import make_reader
+
+        schemas, channels = {}, {}
+        with open(source, "rb") as f:
+            reader = make_reader(f)
+            try:
+                for schema, channel, message in reader.iter_messages(log_time_order=False):
+                    if channel.id not in channels:
+                        sid = 0
+                        if schema is not None:
+                            if schema.id not in schemas:
+                                schemas[schema.id] = self.raw.writer.register_schema(
+                                    schema.name, schema.encoding, schema.data
+                                )
+                            sid = schemas[schema.id]
+                        channels[channel.id] = self.raw.writer.register_channel(
+                            channel.topic, channel.message_encoding, sid, dict(channel.metadata)
+                        )
+                    self.raw.writer.add_message(
+                        channels[channel.id],
+                        message.log_time,
+                        message.data,
+                        message.publish_time,
+                        message.sequence,
+                    )
+            except Exception as e:
+                raise McapFormatError(source, None, None, f"cannot copy input streams: {e}") from e
+
+    def write(
+        self,
+        log_time_ns: int,
+        boxes: np.ndarray,
+        scores: np.ndarray,
+        labels: np.ndarray,
+        bev2global: np.ndarray,
+        valid: np.ndarray | None = None,
+    ) -> None:
+        """Write one frame's detections (`boxes [K, 9]` in the BEV frame of `bev2global`)."""
+        from bevjax import geometry
+
+        boxes = np.asarray(boxes, np.float64)
+        if boxes.ndim != 2 or boxes.shape[1] != 9:
+            raise ValueError(f"boxes must have shape [K, 9], got {list(boxes.shape)}")
+        scores = np.asarray(scores, np.float64).reshape(-1)
+        labels = np.asarray(labels).reshape(-1)
+        keep = np.ones(len(boxes), bool) if valid is None else np.asarray(valid, bool).reshape(-1)
+        bev2global = np.asarray(bev2global, np.float64)
+        entity = SceneEntity(timestamp=_to_stamp(log_time_ns), frame_id="map", id="detections")
+        classes, score_text = [], []
+        for k in np.nonzero(keep)[0]:
+            x, y, z, w, l, h, yaw = boxes[k, :7]
+            name = CLASS_NAMES[int(labels[k])]
+            R = geometry.quat_to_matrix(geometry.yaw_to_quat(yaw))
+            T = bev2global @ geometry.make_transform(R, np.array([x, y, z]))
+            rgba = CLASS_RGBA[name]
+            colour = Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+            entity.cubes.append(
+                CubePrimitive(pose=_pose_msg(T), size=Vector3(x=l, y=w, z=h), color=colour)
+            )
+            top = T.copy()
+            top[:3, 3] += bev2global[:3, :3] @ np.array([0.0, 0.0, h / 2 + 0.3])
+            entity.texts.append(
+                TextPrimitive(
+                    pose=_pose_msg(top),
+                    billboard=True,
+                    font_size=14.0,
+                    scale_invariant=True,
+                    color=colour,
+                    text=f"{name} {scores[k]:.2f}",
+                )
+            )
+            classes.append(name)
+            score_text.append(f"{scores[k]:.4f}")
+        entity.metadata.append(KeyValuePair(key="classes", value=",".join(classes)))
+        entity.metadata.append(KeyValuePair(key="scores", value=",".join(score_text)))
+        self.raw.write(self.topic, SceneUpdate(entities=[entity]), log_time_ns)
+
+    def close(self) -> None:
+        self.raw.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

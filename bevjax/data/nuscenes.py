@@ -1,0 +1,586 @@
+"""nuScenes tables: a random-access frame source (no devkit needed) and a table writer.
+
+`NuScenesSource(root, version, split=None, bev_frame='lidar' | 'ego')` reads
+`<root>/<version>/*.json` (SPEC 7) once, precomputes every keyframe's matrices and
+ground truth in the main process, and reads only the six JPEGs in `[i]` (so grain worker
+processes decode images and never need JAX or the tables).
+
+Frame (DESIGN.md contract plus extras):
+  images `[6, H, W, 3] uint8` RGB (original resolution, CAMERA_NAMES order);
+  lidar2img `[6, 4, 4] float32`: BEV frame -> pixels, through the ego poses at both the
+    LiDAR and the camera timestamps: cam -> ego(t_cam) -> global -> ego(t_lidar) [-> lidar];
+  bev2global `[4, 4] float64` (ego or LiDAR pose at the keyframe's LiDAR time);
+  can_bus `[18] float32` (common.can_bus_vectors); timestamp `[] float64` seconds since
+  the scene's first keyframe; scene_id `[] int32` (index of the scene among all scenes of
+  the version, sorted by name, whatever the split); sample_token (str);
+  ego_translation `[3] float64` (global); gt_boxes `[M, 9] float32` in the BEV frame with
+  devkit velocities (NaN where unknown); gt_labels / gt_attrs / gt_visibility /
+  gt_num_pts (lidar + radar points) / gt_instance `[M] int32`.
+Only annotations whose category maps to one of the 10 detection classes are kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+
+import numpy as np
+
+from bevjax.data import splits as splits_lib
+from bevjax.data.common import (
+    ATTRIBUTE_NAMES,
+    CAMERA_NAMES,
+    CATEGORY_TO_DETECTION,
+    CLASS_NAMES,
+    DETECTION_TO_CATEGORY,
+    LIDAR_NAME,
+    VISIBILITY_LEVELS,
+    DataFormatError,
+    can_bus_vectors,
+    devkit_velocity,
+    global_boxes_to_bev,
+    read_image,
+)
+
+TABLES = (
+    "scene",
+    "sample",
+    "sample_data",
+    "calibrated_sensor",
+    "ego_pose",
+    "sample_annotation",
+    "instance",
+    "category",
+    "attribute",
+    "visibility",
+    "sensor",
+    "log",
+)
+
+
+class _Tables:
+    """The JSON tables of one version, indexed by token; lookups name file and referrer."""
+
+    def __init__(self, root: str, version: str):
+        self.dir = os.path.join(root, version)
+        if not os.path.isdir(self.dir):
+            raise DataFormatError(f"no nuScenes tables: directory {self.dir} does not exist")
+        self.rows: dict[str, list[dict]] = {}
+        self.by_token: dict[str, dict[str, dict]] = {}
+        for table in TABLES:
+            path = os.path.join(self.dir, f"{table}.json")
+            if not os.path.isfile(path):
+                raise DataFormatError(f"missing nuScenes table {path}")
+            try:
+                with open(path) as f:
+                    rows = json.load(f)
+            except json.JSONDecodeError as e:
+                raise DataFormatError(f"{path}: not valid JSON ({e})") from e
+            if not isinstance(rows, list):
+                raise DataFormatError(f"{path}: expected a JSON list of records")
+            self.rows[table] = rows
+            try:
+                self.by_token[table] = {r["token"]: r for r in rows}
+            except (KeyError, TypeError) as e:
+                raise DataFormatError(f"{path}: a record has no 'token'") from e
+
+    def path(self, table: str) -> str:
+        return os.path.join(self.dir, f"{table}.json")
+
+    def get(self, table: str, token: str, *, referrer: str) -> dict:
+        """Record `token` of `table`; a missing token raises naming the file and referrer."""
+        record = self.by_token[table].get(token)
+        if record is None:
+            raise DataFormatError(
+                f"{self.path(table)}: no record with token {token!r} (referenced by {referrer})"
+            )
+        return record
+
+    def field(self, table: str, record: dict, key: str):
+        try:
+            return record[key]
+        except KeyError:
+            raise DataFormatError(
+                f"{self.path(table)}: record {record.get('token')!r} has no field {key!r}"
+            ) from None
+
+
+def _poses(records: list[dict]) -> np.ndarray:
+    """Rigid transforms `[n, 4, 4]` of records with 'rotation' (wxyz) and 'translation'."""
+    from bevjax import geometry  # main process only: geometry imports JAX
+
+    q = np.asarray([r["rotation"] for r in records], np.float64).reshape(-1, 4)
+    t = np.asarray([r["translation"] for r in records], np.float64).reshape(-1, 3)
+    return geometry.make_transform(geometry.quat_to_matrix(q), t)
+
+
+class NuScenesSource:
+    """Random-access keyframes of a nuScenes-format dataset (`len`, `[i]`).
+
+    Args:
+      root: dataset root (holds `<version>/` tables and `samples/`).
+      version: e.g. 'v1.0-trainval', 'v1.0-mini', 'v1.0-synthetic'.
+      split: None (all scenes) or a split name (see `bevjax.data.splits`).
+      bev_frame: 'lidar' (the reference LiDAR frame, as the reference checkpoints) or
+        'ego' (x forward, y left, z up, at the LiDAR timestamp).
+      cameras: camera channels, in the order of the frame's camera axis.
+    """
+
+    def __init__(
+        self,
+        root: str,
+        version: str,
+        split: str | None = None,
+        bev_frame: str = "lidar",
+        cameras: Sequence[str] = CAMERA_NAMES,
+    ):
+        if bev_frame not in ("lidar", "ego"):
+            raise ValueError(f"bev_frame must be 'lidar' or 'ego', got {bev_frame!r}")
+        self.root = root
+        self.version = version
+        self.split = split
+        self.bev_frame = bev_frame
+        self.cameras = tuple(cameras)
+        tables = _Tables(root, version)
+        self._frames = _index_frames(tables, root, version, split, bev_frame, self.cameras)
+        self.scene_ids = np.asarray([f["scene_id"] for f in self._frames], np.int32)
+        self.timestamps = np.asarray([f["timestamp"] for f in self._frames], np.float64)
+        self.sample_tokens = [f["sample_token"] for f in self._frames]
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self._frames):
+            raise IndexError(f"frame index {index} out of range [0, {len(self._frames)})")
+        meta = self._frames[index]
+        images = [
+            read_image(path, context=f"sample {meta['sample_token']}, {cam}", expected_hw=hw)
+            for path, hw, cam in zip(
+                meta["image_paths"], meta["image_hw"], self.cameras, strict=True
+            )
+        ]
+        frame = {k: v for k, v in meta.items() if k not in ("image_paths", "image_hw")}
+        frame["images"] = np.stack(images)
+        return frame
+
+
+def _index_frames(
+    tables: _Tables,
+    root: str,
+    version: str,
+    split: str | None,
+    bev_frame: str,
+    cameras: tuple[str, ...],
+) -> list[dict]:
+    from bevjax import geometry  # main process only
+
+    all_scenes = sorted(tables.rows["scene"], key=lambda s: s["name"])
+    scene_index = {s["token"]: i for i, s in enumerate(all_scenes)}
+    names = [s["name"] for s in all_scenes]
+    chosen = set(
+        names if split is None else splits_lib.split_scene_names(root, version, split, names)
+    )
+    if split is not None and not chosen:
+        raise DataFormatError(
+            f"split {split!r} of {tables.dir} selects no scene present in scene.json"
+        )
+
+    # Key-frame sample_data of every (sample, channel).
+    channel_of_cs = {}
+    for cs in tables.rows["calibrated_sensor"]:
+        sensor = tables.get(
+            "sensor", cs["sensor_token"], referrer=f"calibrated_sensor {cs['token']}"
+        )
+        channel_of_cs[cs["token"]] = sensor["channel"]
+    keyframes: dict[tuple[str, str], dict] = {}
+    for sd in tables.rows["sample_data"]:
+        if not sd.get("is_key_frame", False):
+            continue
+        cs_token = sd["calibrated_sensor_token"]
+        if cs_token not in channel_of_cs:
+            tables.get("calibrated_sensor", cs_token, referrer=f"sample_data {sd['token']}")
+        keyframes[(sd["sample_token"], channel_of_cs[cs_token])] = sd
+    annotations: dict[str, list[dict]] = {}
+    for ann in tables.rows["sample_annotation"]:
+        annotations.setdefault(ann["sample_token"], []).append(ann)
+    instance_index = {r["token"]: i for i, r in enumerate(tables.rows["instance"])}
+    attribute_index = {}
+    for attr in tables.rows["attribute"]:
+        attribute_index[attr["token"]] = (
+            ATTRIBUTE_NAMES.index(attr["name"]) if attr["name"] in ATTRIBUTE_NAMES else -1
+        )
+    label_of_instance: dict[str, int] = {}
+    for inst in tables.rows["instance"]:
+        cat = tables.get("category", inst["category_token"], referrer=f"instance {inst['token']}")
+        det = CATEGORY_TO_DETECTION.get(cat["name"])
+        label_of_instance[inst["token"]] = -1 if det is None else CLASS_NAMES.index(det)
+
+    def sample_time(token: str, referrer: str) -> float:
+        return 1e-6 * tables.get("sample", token, referrer=referrer)["timestamp"]
+
+    sensor_pose: dict[str, np.ndarray] = {}  # calibrated_sensor token -> sensor -> ego
+
+    def calibration(token: str, referrer: str) -> tuple[dict, np.ndarray]:
+        record = tables.get("calibrated_sensor", token, referrer=referrer)
+        if token not in sensor_pose:
+            sensor_pose[token] = _poses([record])[0]
+        return record, sensor_pose[token]
+
+    frames: list[dict] = []
+    for scene in all_scenes:
+        if scene["name"] not in chosen:
+            continue
+        token = scene["first_sample_token"]
+        scene_start = None
+        referrer = f"scene {scene['token']} ({scene['name']}) first_sample_token"
+        while token:
+            sample = tables.get("sample", token, referrer=referrer)
+            t_sample = 1e-6 * sample["timestamp"]
+            scene_start = t_sample if scene_start is None else scene_start
+            lidar_sd = keyframes.get((token, LIDAR_NAME))
+            if lidar_sd is None:
+                raise DataFormatError(
+                    f"{tables.path('sample_data')}: sample {token} has no key-frame "
+                    f"{LIDAR_NAME} record"
+                )
+            sds = [lidar_sd]
+            for cam in cameras:
+                sd = keyframes.get((token, cam))
+                if sd is None:
+                    raise DataFormatError(
+                        f"{tables.path('sample_data')}: sample {token} has no key-frame "
+                        f"{cam} record"
+                    )
+                sds.append(sd)
+            # Ego poses at the LiDAR time and at each camera's own time, in one batch.
+            ego2global = _poses(
+                [
+                    tables.get(
+                        "ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}"
+                    )
+                    for sd in sds
+                ]
+            )
+            _, lidar2ego = calibration(
+                lidar_sd["calibrated_sensor_token"], f"sample_data {lidar_sd['token']}"
+            )
+            bev2global = ego2global[0] @ lidar2ego if bev_frame == "lidar" else ego2global[0]
+            global2bev = geometry.invert_transform(bev2global)
+            Ks, cam2bev, paths, hws = [], [], [], []
+            for c, (cam, sd) in enumerate(zip(cameras, sds[1:], strict=True)):
+                cs, cam2ego = calibration(
+                    sd["calibrated_sensor_token"], f"sample_data {sd['token']}"
+                )
+                K = np.asarray(
+                    tables.field("calibrated_sensor", cs, "camera_intrinsic"), np.float64
+                )
+                if K.shape != (3, 3):
+                    raise DataFormatError(
+                        f"{tables.path('calibrated_sensor')}: record {cs['token']} ({cam}) has "
+                        f"camera_intrinsic of shape {list(K.shape)}, expected [3, 3]"
+                    )
+                Ks.append(K)
+                cam2bev.append(global2bev @ ego2global[1 + c] @ cam2ego)
+                paths.append(os.path.join(root, sd["filename"]))
+                hws.append((int(sd["height"]), int(sd["width"])) if sd.get("height") else None)
+            lidar2img = geometry.lidar2img_from_calibration(np.stack(Ks), np.stack(cam2bev))
+
+            anns = []
+            for a in annotations.get(token, []):
+                if a["instance_token"] not in label_of_instance:
+                    tables.get(
+                        "instance", a["instance_token"], referrer=f"sample_annotation {a['token']}"
+                    )
+                if label_of_instance[a["instance_token"]] >= 0:  # a detection class
+                    anns.append(a)
+            num = len(anns)
+            translation = np.zeros((num, 3))
+            size = np.zeros((num, 3))
+            rotation = np.zeros((num, 3, 3))
+            velocity = np.zeros((num, 3))
+            labels = np.zeros(num, np.int32)
+            attrs = np.full(num, -1, np.int32)
+            vis = np.zeros(num, np.int32)
+            num_pts = np.zeros(num, np.int32)
+            inst = np.zeros(num, np.int32)
+            if num:
+                quats = np.asarray([ann["rotation"] for ann in anns], np.float64)
+                rotation = geometry.quat_to_matrix(quats)
+            for m, ann in enumerate(anns):
+                ref = f"sample_annotation {ann['token']}"
+                translation[m] = ann["translation"]
+                size[m] = ann["size"]
+                first = (
+                    tables.get("sample_annotation", ann["prev"], referrer=ref + " prev")
+                    if ann["prev"]
+                    else ann
+                )
+                last = (
+                    tables.get("sample_annotation", ann["next"], referrer=ref + " next")
+                    if ann["next"]
+                    else ann
+                )
+                velocity[m] = devkit_velocity(
+                    [first["translation"], last["translation"]],
+                    [
+                        sample_time(first["sample_token"], ref),
+                        sample_time(last["sample_token"], ref),
+                    ],
+                    bool(ann["prev"]),
+                    bool(ann["next"]),
+                )
+                labels[m] = label_of_instance[ann["instance_token"]]
+                inst[m] = instance_index[ann["instance_token"]]
+                for attr_token in ann.get("attribute_tokens", []):
+                    if attr_token not in attribute_index:
+                        tables.get("attribute", attr_token, referrer=ref)
+                    if attribute_index[attr_token] >= 0:
+                        attrs[m] = attribute_index[attr_token]
+                if ann.get("visibility_token"):
+                    vis[m] = int(
+                        tables.get("visibility", ann["visibility_token"], referrer=ref)["token"]
+                    )
+                num_pts[m] = int(ann.get("num_lidar_pts", 0)) + int(ann.get("num_radar_pts", 0))
+            boxes = global_boxes_to_bev(translation, size, rotation, velocity, bev2global)
+            frames.append(
+                {
+                    "lidar2img": lidar2img.astype(np.float32),
+                    "bev2global": bev2global,
+                    "timestamp": np.float64(t_sample - scene_start),
+                    "scene_id": np.int32(scene_index[scene["token"]]),
+                    "sample_token": token,
+                    "ego_translation": ego2global[0, :3, 3].copy(),
+                    "gt_boxes": boxes.astype(np.float32),
+                    "gt_labels": labels,
+                    "gt_attrs": attrs,
+                    "gt_visibility": vis,
+                    "gt_num_pts": num_pts,
+                    "gt_instance": inst,
+                    "image_paths": paths,
+                    "image_hw": hws,
+                }
+            )
+            referrer = f"sample {token} next"
+            token = sample["next"]
+    if frames:
+        can_bus = can_bus_vectors(
+            np.stack([f["bev2global"] for f in frames]),
+            np.asarray([f["timestamp"] for f in frames]),
+            np.asarray([f["scene_id"] for f in frames]),
+        )
+        for f, c in zip(frames, can_bus, strict=True):
+            f["can_bus"] = c
+    return frames
+
+
+# ------------------------------------------------------------------ writing
+def _token(*parts) -> str:
+    """A deterministic 32-hex-digit token (nuScenes style) from its parts."""
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def image_filename(scene_name: str, camera: str, time_us: int) -> str:
+    """Path of a camera image relative to the root, in nuScenes' naming."""
+    return f"samples/{camera}/{scene_name}__{camera}__{time_us}.jpg"
+
+
+def write_sample_images(root: str, scene, rendered, jpegs: Sequence[bytes]) -> None:
+    """Write the six JPEGs of one rendered synthetic keyframe under `root/samples/`."""
+    for cam, time_us, data in zip(CAMERA_NAMES, rendered.camera_times_us, jpegs, strict=True):
+        path = os.path.join(root, image_filename(scene.name, cam, time_us))
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "wb") as f:
+            f.write(data)
+
+
+def _quat(R: np.ndarray) -> list[float]:
+    from bevjax import geometry
+
+    return geometry.matrix_to_quat(R).tolist()
+
+
+def write_tables(root: str, version: str, results: Sequence[dict]) -> None:
+    """Write the twelve nuScenes tables of rendered synthetic scenes to `root/version/`.
+
+    `results` are the per-scene outputs of the synthetic generator: {'scene': summary
+    (name, index, seed, rig, lidar2ego), 'samples': [RenderedSample]}. The LiDAR has a
+    calibrated sensor and key-frame sample_data records (so the LiDAR-frame path works)
+    but no point-cloud files.
+    """
+    from bevjax import geometry
+
+    out = {t: [] for t in TABLES}
+    sensors = {name: _token("sensor", name) for name in (*CAMERA_NAMES, LIDAR_NAME)}
+    for name, token in sensors.items():
+        out["sensor"].append(
+            {
+                "token": token,
+                "channel": name,
+                "modality": "lidar" if name == LIDAR_NAME else "camera",
+            }
+        )
+    categories = {}
+    for i, det in enumerate(CLASS_NAMES):
+        cat = DETECTION_TO_CATEGORY[det]
+        categories[det] = _token("category", cat)
+        out["category"].append(
+            {"token": categories[det], "name": cat, "description": det, "index": i}
+        )
+    attributes = {}
+    for name in ATTRIBUTE_NAMES:
+        attributes[name] = _token("attribute", name)
+        out["attribute"].append({"token": attributes[name], "name": name, "description": name})
+    for level, text in VISIBILITY_LEVELS.items():
+        out["visibility"].append(
+            {
+                "token": str(level),
+                "level": text,
+                "description": f"visibility of whole object is {text}",
+            }
+        )
+
+    for result in results:
+        scene, samples = result["scene"], result["samples"]
+        key = (scene["seed"], scene["name"])
+        rig = scene["rig"]
+        log_token = _token(*key, "log")
+        out["log"].append(
+            {
+                "token": log_token,
+                "logfile": scene["name"],
+                "vehicle": "synthetic",
+                "date_captured": "2018-08-01",
+                "location": "synthetic-city",
+            }
+        )
+        cs_tokens = {}
+        for c, cam in enumerate(CAMERA_NAMES):
+            cs_tokens[cam] = _token(*key, "cs", cam)
+            pose = rig["cam2ego"][c]
+            out["calibrated_sensor"].append(
+                {
+                    "token": cs_tokens[cam],
+                    "sensor_token": sensors[cam],
+                    "translation": pose[:3, 3].tolist(),
+                    "rotation": _quat(pose[:3, :3]),
+                    "camera_intrinsic": rig["K"][c].tolist(),
+                }
+            )
+        cs_tokens[LIDAR_NAME] = _token(*key, "cs", LIDAR_NAME)
+        lidar2ego = scene["lidar2ego"]
+        out["calibrated_sensor"].append(
+            {
+                "token": cs_tokens[LIDAR_NAME],
+                "sensor_token": sensors[LIDAR_NAME],
+                "translation": lidar2ego[:3, 3].tolist(),
+                "rotation": _quat(lidar2ego[:3, :3]),
+                "camera_intrinsic": [],
+            }
+        )
+        sample_tokens = [_token(*key, "sample", k) for k in range(len(samples))]
+        scene_token = _token(*key, "scene")
+        out["scene"].append(
+            {
+                "token": scene_token,
+                "log_token": log_token,
+                "nbr_samples": len(samples),
+                "first_sample_token": sample_tokens[0],
+                "last_sample_token": sample_tokens[-1],
+                "name": scene["name"],
+                "description": "synthetic",
+            }
+        )
+        prev_sd = {}
+        prev_ann: dict[int, dict] = {}
+        instances: dict[int, dict] = {}
+        h, w = rig["image_hw"]
+        for k, rs in enumerate(samples):
+            out["sample"].append(
+                {
+                    "token": sample_tokens[k],
+                    "timestamp": rs.lidar_time_us,
+                    "prev": sample_tokens[k - 1] if k > 0 else "",
+                    "next": sample_tokens[k + 1] if k + 1 < len(samples) else "",
+                    "scene_token": scene_token,
+                }
+            )
+            channels = [(LIDAR_NAME, rs.lidar_time_us, rs.lidar_ego2global, None)]
+            for c, cam in enumerate(CAMERA_NAMES):
+                fname = image_filename(scene["name"], cam, rs.camera_times_us[c])
+                channels.append((cam, rs.camera_times_us[c], rs.camera_ego2global[c], fname))
+            for channel, time_us, pose, fname in channels:
+                sd_token = _token(*key, "sd", k, channel)
+                ep_token = _token(*key, "ego_pose", k, channel)
+                out["ego_pose"].append(
+                    {
+                        "token": ep_token,
+                        "timestamp": time_us,
+                        "rotation": _quat(pose[:3, :3]),
+                        "translation": pose[:3, 3].tolist(),
+                    }
+                )
+                is_cam = fname is not None
+                record = {
+                    "token": sd_token,
+                    "sample_token": sample_tokens[k],
+                    "ego_pose_token": ep_token,
+                    "calibrated_sensor_token": cs_tokens[channel],
+                    "timestamp": time_us,
+                    "fileformat": "jpg" if is_cam else "pcd",
+                    "is_key_frame": True,
+                    "height": h if is_cam else 0,
+                    "width": w if is_cam else 0,
+                    "filename": fname
+                    if is_cam
+                    else f"samples/{LIDAR_NAME}/{scene['name']}__{LIDAR_NAME}__{time_us}.pcd.bin",
+                    "prev": prev_sd[channel]["token"] if channel in prev_sd else "",
+                    "next": "",
+                }
+                if channel in prev_sd:
+                    prev_sd[channel]["next"] = sd_token
+                prev_sd[channel] = record
+                out["sample_data"].append(record)
+            # Boxes only yaw: their quaternions directly, with w >= 0 as matrix_to_quat gives.
+            yaw_quats = geometry.yaw_to_quat(np.asarray(rs.yaw, np.float64)).reshape(-1, 4)
+            yaw_quats *= np.where(yaw_quats[:, :1] < 0, -1.0, 1.0)
+            for m in range(len(rs.instance)):
+                obj = int(rs.instance[m])
+                ann_token = _token(*key, "ann", k, obj)
+                inst_token = _token(*key, "instance", obj)
+                attr = int(rs.attribute[m])
+                record = {
+                    "token": ann_token,
+                    "sample_token": sample_tokens[k],
+                    "instance_token": inst_token,
+                    "visibility_token": str(int(rs.visibility[m])),
+                    "attribute_tokens": [attributes[ATTRIBUTE_NAMES[attr]]] if attr >= 0 else [],
+                    "translation": rs.translation[m].tolist(),
+                    "size": rs.size_wlh[m].tolist(),
+                    "rotation": yaw_quats[m].tolist(),
+                    "prev": prev_ann[obj]["token"] if obj in prev_ann else "",
+                    "next": "",
+                    "num_lidar_pts": int(rs.num_lidar_pts[m]),
+                    "num_radar_pts": int(rs.num_radar_pts[m]),
+                }
+                if obj in prev_ann:
+                    prev_ann[obj]["next"] = ann_token
+                prev_ann[obj] = record
+                out["sample_annotation"].append(record)
+                if obj not in instances:
+                    instances[obj] = {
+                        "token": inst_token,
+                        "category_token": categories[CLASS_NAMES[int(rs.label[m])]],
+                        "nbr_annotations": 0,
+                        "first_annotation_token": ann_token,
+                        "last_annotation_token": ann_token,
+                    }
+                instances[obj]["nbr_annotations"] += 1
+                instances[obj]["last_annotation_token"] = ann_token
+        out["instance"].extend(instances[i] for i in sorted(instances))
+    os.makedirs(os.path.join(root, version), exist_ok=True)
+    for table, rows in out.items():
+        with open(os.path.join(root, version, f"{table}.json"), "w") as f:
+            json.dump(rows, f)
