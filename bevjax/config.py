@@ -14,38 +14,181 @@ PRESETS = ("nano", "tiny", "small", "base")
 
 # ---------------------------------------------------------------- model section
 def _model_config(preset: str) -> ml_collections.ConfigDict:
+    """Architecture, ablation switches and state rules (SPEC 1-3). nano is a CPU-sized
+    model (small CNN, 50x50 BEV, 2 + 2 layers, 6 x 128x224 images); tiny/small/base are
+    the reference configurations (DCNv2 of small/base not built yet)."""
     m = ml_collections.ConfigDict()
     m.preset = preset
     m.num_cams = 6
     m.num_classes = 10
-    m.image_hw = (480, 800)
+    # Padded input size (H, W); lidar2img maps to pixels of this image.
+    m.image_hw = {"nano": (128, 224), "tiny": (480, 800), "small": (736, 1280)}.get(
+        preset, (928, 1600)
+    )
+    # Backbone: 'cnn' (nano) | 'resnet18' | 'resnet50' | 'resnet101'.
+    m.backbone = {"nano": "cnn", "tiny": "resnet50"}.get(preset, "resnet101")
+    m.backbone_style = "pytorch" if preset in ("nano", "tiny") else "caffe"
+    m.backbone_out_indices = (1, 2, 3) if preset == "base" else (3,)  # 3 = C5
+    m.backbone_dcn = False  # DCNv2 in stages 3-4 (small/base in SPEC 1): not built yet
+    m.cnn_widths = (16, 32, 64, 128)  # SmallCNN stages (stride 2 each)
+    m.fpn_levels = 4 if preset == "base" else 1
+    # Normalisation inside the model (uint8 RGB in); caffe style is BGR with std 1.
+    if m.backbone_style == "caffe":
+        m.image_mean, m.image_std, m.image_bgr = (103.53, 116.28, 123.675), (1.0, 1.0, 1.0), True
+    else:
+        m.image_mean = (123.675, 116.28, 103.53)
+        m.image_std = (58.395, 57.12, 57.375)
+        m.image_bgr = False
+
+    m.embed_dims = 64 if preset == "nano" else 256
+    m.num_heads = 4 if preset == "nano" else 8
+    m.ffn_dims = 2 * m.embed_dims
+    m.bev_hw = {"nano": (50, 50), "tiny": (50, 50), "small": (150, 150)}.get(preset, (200, 200))
+    m.num_encoder_layers = {"nano": 2, "base": 6}.get(preset, 3)
+    m.num_decoder_layers = 2 if preset == "nano" else 6
+    m.num_queries = 200 if preset == "nano" else 900
+    m.tsa_points = 4
+    m.sca_points = 8
+    m.decoder_points = 4
+    m.num_pillar_heights = 4
+    m.pc_range = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)  # = geometry.PC_RANGE
+    m.post_center_range = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # = POST_CENTER_RANGE
+    m.max_detections = 300
+    m.dropout = 0.1
+    m.dtype = "float32"  # compute dtype: 'float32' | 'bfloat16' (params stay float32)
+
+    # Ablations (paper tables): sca 'local' | 'points' | 'global'; temporal False is
+    # BEVFormer-S; align_history False is ablation A; offsets_from 'query' is ablation B.
+    m.sca = "local"
+    m.temporal = True
+    m.align_history = True
+    m.offsets_from = "query_and_history"
+    # Hit queries per (sample, camera) kept by spatial cross-attention; more are dropped
+    # and counted in outputs['diagnostics']['sca_overflow']. 0 = dense masked form.
+    # Default H*W / 2: the busiest camera of the nuScenes-like rig (CAM_BACK) hits 25 % of
+    # the queries, so this leaves 2x margin and halves the work of the dense form.
+    m.sca_capacity = {"nano": 1250, "tiny": 1250, "small": 11250}.get(preset, 20000)
+
+    # History state: 'relative' recomputes CAN-bus slots 0:7 and 16:18 from the poses,
+    # 'reference' uses frame['can_bus'] as given. Reset where the scene changes, the time
+    # gap exceeds max_time_gap (s) or the pose jumps more than these bounds.
+    m.can_bus_mode = "relative"
+    m.max_time_gap = 2.0
+    m.max_pose_jump_m = 20.0
+    m.max_pose_jump_deg = 45.0
     return m
 
 
 # ----------------------------------------------------------------- data section
 def _data_config(preset: str) -> ml_collections.ConfigDict:
+    """Sources, image sizes, augmentation, clips, GT padding, workers (bevjax/data)."""
     d = ml_collections.ConfigDict()
-    d.root = ""
+    d.source = "synthetic"  # 'synthetic' | 'nuscenes' | 'mcap'
+    d.root = ""  # dataset directory; for 'synthetic' generated there when missing
+    d.version = "v1.0-trainval"  # nuScenes table version ('nuscenes' source)
+    d.bev_frame = "lidar"  # 'lidar' (reference frame, nuScenes LIDAR_TOP) or 'ego'
+    d.allow_truncated = False  # MCAP: keep the intact frames before a truncation
+    # Every camera is resized to resize_hw, then padded (or cropped) to image_hw (SPEC 1:
+    # tiny 0.5 scale 450x800 -> 480x800; small 0.8 -> 720x1280 -> 736x1280; base 928x1600;
+    # nano 0.14 -> 126x224 -> 128x224). image_hw must equal model.image_hw.
+    sizes = {
+        "nano": ((126, 224), (128, 224)),
+        "tiny": ((450, 800), (480, 800)),
+        "small": ((720, 1280), (736, 1280)),
+        "base": ((900, 1600), (928, 1600)),
+    }
+    d.resize_hw, d.image_hw = sizes[preset]
+    d.random_scale = (1.0, 1.0)  # extra random rescale of the whole clip (then crop/pad)
+    d.flip_prob = 0.0  # horizontal flip of the whole rig, per clip (the reference: none)
+    d.photometric = preset != "nano"  # PhotoMetricDistortion on every frame (reference)
+    d.grid_mask_prob = 0.0 if preset == "nano" else 0.7  # GridMask on the trained frame
+    d.clip_length = 0  # 0: config.train.clip_length
+    d.clip_window = 4  # history drawn from the previous 4 keyframes (SPEC 5)
+    d.max_gt = 64 if preset == "nano" else 160  # GT boxes padded to this count
+    d.max_gt_eval = 0  # 0: the largest count in the batch
+    d.filter_empty_gt = True  # training drops GT boxes without LiDAR/radar points
+    d.num_workers = 0 if preset == "nano" else 4  # grain worker processes
+    d.worker_buffer_size = 2  # batches produced ahead per worker
+    d.read_threads = 2  # threads per process turning records into clips
+    d.prefetch_buffer_size = 4  # clips in flight per process
+    # The synthetic world generated for source 'synthetic' (about a minute on 2 cores).
+    d.synthetic = ml_collections.ConfigDict()
+    d.synthetic.num_scenes = 10  # 8 train + 2 val (last 20 % of scenes)
+    d.synthetic.samples_per_scene = 30
+    d.synthetic.scale = 0.14 if preset == "nano" else 0.25  # 224x126 / 400x225 images
+    d.synthetic.seed = 0
+    d.synthetic.formats = ("nuscenes",)
     return d
 
 
 # ---------------------------------------------------------------- train section
 def _train_config(preset: str) -> ml_collections.ConfigDict:
+    """Optimiser, schedule, losses, checkpoints (SPEC 1 training, SPEC 3 losses)."""
     t = ml_collections.ConfigDict()
-    t.steps = 1000
-    t.batch_size = 1
+    t.steps = 1000  # optimiser steps of the whole run (also the cosine horizon)
+    t.batch_size = 1  # global batch, in clips (the reference: 1 clip per GPU x 8)
+    t.clip_length = 4 if preset == "base" else 3  # frames per clip, the last one trained
+    # The compute dtype is config.model.dtype (one place); losses always run in float32.
+    # AdamW with a lower rate on the backbone; 'frozen' parameters are never updated.
+    t.learning_rate = 2e-4
+    t.weight_decay = 0.01
+    t.backbone_lr_multiplier = 0.1
+    t.warmup_steps = 500
+    t.warmup_start_factor = 1.0 / 3.0  # linear warm-up from lr / 3
+    t.min_lr_factor = 1e-3  # cosine decays to lr x 1e-3 at `steps`
+    t.grad_clip_norm = 35.0
+    # Non-finite loss or gradients: the update is skipped and counted; this many in a row
+    # stops training (the last good checkpoint stays intact).
+    t.max_nonfinite_in_a_row = 5
+    # Checkpoints (orbax, asynchronous, atomic) every `checkpoint_every` steps.
+    t.checkpoint_every = 500
+    t.keep_checkpoints = 3
+    t.log_every = 10
+    t.eval_every = 0  # 0: evaluate only at the end
+    # Detection loss and matching cost (SPEC 3).
+    t.loss = ml_collections.ConfigDict()
+    t.loss.focal_gamma = 2.0
+    t.loss.focal_alpha = 0.25
+    t.loss.cls_weight = 2.0
+    t.loss.box_weight = 0.25
+    t.loss.code_weights = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+    t.loss.match_cls_weight = 2.0
+    t.loss.match_box_weight = 0.25
     return t
 
 
 def _parallel_config(preset: str) -> ml_collections.ConfigDict:
+    """Data parallelism: 'jit' (NamedSharding over a 'data' mesh axis) or 'pmap'."""
     p = ml_collections.ConfigDict()
     p.mode = "jit"
+    p.num_devices = 0  # 0: all local devices (times processes)
+    # Multi-host: call jax.distributed.initialize() (also when BEVJAX_DISTRIBUTED=1).
+    p.distributed = False
     return p
 
 
 # ----------------------------------------------------------------- eval section
 def _eval_config(preset: str) -> ml_collections.ConfigDict:
+    """Evaluation: nuScenes detection (detection_cvpr_2019, SPEC 6), BEV IoU, visibility
+    recall, extrinsics noise. `bevjax.eval.detection.DetectionConfig(**detection)`."""
+    del preset  # the metrics do not depend on the model size
     e = ml_collections.ConfigDict()
+    e.detection = ml_collections.ConfigDict(
+        {
+            "dist_ths": (0.5, 1.0, 2.0, 4.0),
+            "dist_th_tp": 2.0,
+            "min_recall": 0.1,
+            "min_precision": 0.1,
+            "max_boxes_per_sample": 500,
+            "mean_ap_weight": 5.0,
+        }
+    )
+    e.segmentation_threshold = 0.5  # BEV IoU: a cell is positive at probability >= this
+    e.visibility_dist_th = 2.0  # m, recall by visibility bin
+    e.visibility_max_predictions = 300
+    e.noise_level = 0  # camera-extrinsics noise level i (paper appendix); 0: none
+    e.noise_seed = 0
+    e.waymo_iou_thresholds = (0.5, 0.7)
     return e
 
 

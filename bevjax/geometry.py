@@ -102,14 +102,19 @@ def reference_points_2d(bev_h: int, bev_w: int) -> jax.Array:
     return jnp.asarray(np.stack([x, y], axis=-1), jnp.float32)
 
 
-def bev_cell_centres(bev_h: int, bev_w: int, pc_range: Sequence[float] = PC_RANGE) -> jax.Array:
-    """BEV cell centres in metres in the BEV frame: `[H*W, 2]` float32 (x from col, y from row)."""
+def _cell_centres_np(bev_h: int, bev_w: int, pc_range: Sequence[float]) -> np.ndarray:
+    """Host (numpy float64) cell centres `[H*W, 2]`; a constant, so it is safe under jit."""
     _check_grid(bev_h, bev_w)
     x_min, y_min, _, x_max, y_max, _ = _check_range(pc_range)
     rows, cols = np.meshgrid(np.arange(bev_h), np.arange(bev_w), indexing="ij")
     x = x_min + (cols.reshape(-1) + 0.5) / bev_w * (x_max - x_min)
     y = y_min + (rows.reshape(-1) + 0.5) / bev_h * (y_max - y_min)
-    return jnp.asarray(np.stack([x, y], axis=-1), jnp.float32)
+    return np.stack([x, y], axis=-1)
+
+
+def bev_cell_centres(bev_h: int, bev_w: int, pc_range: Sequence[float] = PC_RANGE) -> jax.Array:
+    """BEV cell centres in metres in the BEV frame: `[H*W, 2]` float32 (x from col, y from row)."""
+    return jnp.asarray(_cell_centres_np(bev_h, bev_w, pc_range), jnp.float32)
 
 
 def pillar_heights(pc_range: Sequence[float] = PC_RANGE, num_heights: int = 4) -> np.ndarray:
@@ -135,7 +140,7 @@ def pillar_points(
     at each height z = z_min + z_norm * (z_max - z_min), z_norm from `pillar_heights`.
     """
     _, _, z_min, _, _, z_max = _check_range(pc_range)
-    xy = np.asarray(bev_cell_centres(bev_h, bev_w, pc_range), np.float64)  # [H*W, 2]
+    xy = _cell_centres_np(bev_h, bev_w, pc_range)  # [H*W, 2]
     z = z_min + pillar_heights(pc_range, num_heights) * (z_max - z_min)  # [n]
     num_cells = bev_h * bev_w
     points = np.concatenate(

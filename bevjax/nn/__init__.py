@@ -1,0 +1,1 @@
+"""Flax modules of BEVFormer: backbone, neck, attention, encoder, heads."""

@@ -1,0 +1,448 @@
+"""BEVFormer: the frame step, the clip scan and the explicit history state.
+
+One frame step is the unit: `frame_step(variables, state, frame)` normalises the uint8
+images, runs backbone -> FPN -> BEV encoder (TSA on the aligned history, SCA on the
+cameras) -> detection head, and returns the outputs with the next `BEVState`. The state
+carries the previous BEV, its pose and scene id; nothing is hidden in module state.
+
+Shapes: B batch, T clip length, N cameras, H x W images, Q = bev_h * bev_w, C embed dims,
+L decoder layers, K object queries.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from bevjax import geometry
+from bevjax.nn.backbone import build_backbone
+from bevjax.nn.encoder import BEVEncoder
+from bevjax.nn.heads import DetectionHead
+from bevjax.nn.neck import FPN
+
+# The frame keys the model reads (others, e.g. gt_boxes or sample_token, are ignored).
+FRAME_KEYS = ("images", "lidar2img", "bev2global", "can_bus", "timestamp", "scene_id")
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+@flax.struct.dataclass
+class BEVState:
+    """The history a frame step reads and writes.
+
+    bev [B, H*W, C] float32 previous BEV features; bev2global [B, 4, 4] float32 pose of
+    the previous BEV frame; scene_id [B] int32; timestamp [B] float32 (seconds since the
+    scene start); valid [B] bool (False: no history, e.g. before the first frame).
+    """
+
+    bev: jax.Array
+    bev2global: jax.Array
+    scene_id: jax.Array
+    timestamp: jax.Array
+    valid: jax.Array
+
+
+class BEVFormer(nn.Module):
+    """images [B, N, H, W, 3] uint8 (+ geometry and history) -> outputs dict."""
+
+    # backbone and neck
+    backbone: str = "resnet50"
+    backbone_style: str = "pytorch"
+    backbone_out_indices: tuple[int, ...] = (3,)
+    backbone_dcn: bool = False
+    cnn_widths: tuple[int, ...] = (16, 32, 64, 128)
+    fpn_levels: int = 1
+    image_mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
+    image_std: tuple[float, float, float] = (58.395, 57.12, 57.375)
+    image_bgr: bool = False
+    image_hw: tuple[int, int] = (480, 800)
+    num_cams: int = 6
+    # transformer
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    bev_hw: tuple[int, int] = (50, 50)
+    num_encoder_layers: int = 3
+    num_decoder_layers: int = 6
+    num_queries: int = 900
+    num_classes: int = 10
+    tsa_points: int = 4
+    sca_points: int = 8
+    decoder_points: int = 4
+    num_pillar_heights: int = 4
+    sca: str = "local"
+    sca_capacity: int = 0
+    offsets_from: str = "query_and_history"
+    pc_range: tuple[float, ...] = geometry.PC_RANGE
+    dropout: float = 0.1
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        self.image_backbone = build_backbone(
+            self.backbone,
+            style=self.backbone_style,
+            out_indices=self.backbone_out_indices,
+            dcn=self.backbone_dcn,
+            cnn_widths=self.cnn_widths,
+            dtype=self.dtype,
+        )
+        self.neck = FPN(self.embed_dims, self.fpn_levels, self.dtype)
+        self.encoder = BEVEncoder(
+            bev_hw=tuple(self.bev_hw),
+            embed_dims=self.embed_dims,
+            num_heads=self.num_heads,
+            ffn_dims=self.ffn_dims,
+            num_layers=self.num_encoder_layers,
+            num_levels=self.fpn_levels,
+            num_cams=self.num_cams,
+            tsa_points=self.tsa_points,
+            sca_points=self.sca_points,
+            num_pillar_heights=self.num_pillar_heights,
+            sca_mode=self.sca,
+            sca_capacity=self.sca_capacity,
+            offsets_from=self.offsets_from,
+            pc_range=tuple(self.pc_range),
+            image_hw=tuple(self.image_hw),
+            dropout=self.dropout,
+            dtype=self.dtype,
+        )
+        self.head = DetectionHead(
+            num_queries=self.num_queries,
+            embed_dims=self.embed_dims,
+            num_heads=self.num_heads,
+            ffn_dims=self.ffn_dims,
+            num_layers=self.num_decoder_layers,
+            num_points=self.decoder_points,
+            num_classes=self.num_classes,
+            pc_range=tuple(self.pc_range),
+            dropout=self.dropout,
+            dtype=self.dtype,
+        )
+
+    def image_features(self, images: jax.Array) -> list[jax.Array]:
+        """images [B, N, H, W, 3] uint8 RGB -> levels [B, N, h_l, w_l, C]."""
+        batch, cams, height, width, _ = images.shape
+        x = images.astype(jnp.float32)
+        if self.image_bgr:
+            x = x[..., ::-1]
+        mean = jnp.asarray(self.image_mean, jnp.float32)[None, None, None, None, :]
+        std = jnp.asarray(self.image_std, jnp.float32)[None, None, None, None, :]
+        x = ((x - mean) / std).reshape(batch * cams, height, width, 3).astype(self.dtype)
+        levels = self.neck(self.image_backbone(x))
+        return [f.reshape(batch, cams, *f.shape[1:]) for f in levels]
+
+    def encode_bev(
+        self,
+        features: list[jax.Array],
+        lidar2img: jax.Array,
+        can_bus: jax.Array,
+        history: jax.Array,
+        history_valid: jax.Array,
+        train: bool = False,
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """The BEV encoder alone on given FPN levels [B, N, h_l, w_l, C] (benchmarks)."""
+        return self.encoder(features, lidar2img, can_bus, history, history_valid, not train)
+
+    def __call__(
+        self,
+        images: jax.Array,
+        lidar2img: jax.Array,
+        can_bus: jax.Array,
+        history: jax.Array,
+        history_valid: jax.Array,
+        train: bool = False,
+        with_head: bool = True,
+    ) -> dict[str, Any]:
+        """images [B, N, H, W, 3] uint8, lidar2img [B, N, 4, 4], can_bus [B, 18], history
+        [B, Q, C] (already aligned), history_valid [B] bool.
+
+        Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
+        'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32).
+        """
+        deterministic = not train
+        features = self.image_features(images)
+        bev, diagnostics = self.encoder(
+            features, lidar2img, can_bus, history, history_valid, deterministic
+        )
+        outputs = {"bev": bev.astype(jnp.float32), "diagnostics": diagnostics}
+        if with_head:
+            cls_logits, box_code = self.head(bev, tuple(self.bev_hw), deterministic)
+            outputs["cls_logits"] = cls_logits
+            outputs["box_code"] = box_code
+        return outputs
+
+
+def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
+    """The BEVFormer module of `config.model` (plain fields only)."""
+    m = config.model
+    if m.dtype not in _DTYPES:
+        raise ValueError(f"config.model.dtype must be one of {tuple(_DTYPES)}, got {m.dtype!r}")
+    return BEVFormer(
+        backbone=m.backbone,
+        backbone_style=m.backbone_style,
+        backbone_out_indices=tuple(m.backbone_out_indices),
+        backbone_dcn=bool(m.backbone_dcn),
+        cnn_widths=tuple(m.cnn_widths),
+        fpn_levels=int(m.fpn_levels),
+        image_mean=tuple(m.image_mean),
+        image_std=tuple(m.image_std),
+        image_bgr=bool(m.image_bgr),
+        image_hw=tuple(m.image_hw),
+        num_cams=int(m.num_cams),
+        embed_dims=int(m.embed_dims),
+        num_heads=int(m.num_heads),
+        ffn_dims=int(m.ffn_dims),
+        bev_hw=tuple(m.bev_hw),
+        num_encoder_layers=int(m.num_encoder_layers),
+        num_decoder_layers=int(m.num_decoder_layers),
+        num_queries=int(m.num_queries),
+        num_classes=int(m.num_classes),
+        tsa_points=int(m.tsa_points),
+        sca_points=int(m.sca_points),
+        decoder_points=int(m.decoder_points),
+        num_pillar_heights=int(m.num_pillar_heights),
+        sca=m.sca,
+        sca_capacity=int(m.sca_capacity),
+        offsets_from=m.offsets_from,
+        pc_range=tuple(m.pc_range),
+        dropout=float(m.dropout),
+        dtype=_DTYPES[m.dtype],
+    )
+
+
+# ------------------------------------------------------------------------- state
+def init_state(config: ml_collections.ConfigDict, batch_size: int) -> BEVState:
+    """An empty state (valid False everywhere) for `batch_size` streams."""
+    m = config.model
+    num_query = m.bev_hw[0] * m.bev_hw[1]
+    return BEVState(
+        bev=jnp.zeros((batch_size, num_query, m.embed_dims), jnp.float32),
+        bev2global=jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (batch_size, 4, 4)),
+        scene_id=jnp.full((batch_size,), -1, jnp.int32),
+        timestamp=jnp.zeros((batch_size,), jnp.float32),
+        valid=jnp.zeros((batch_size,), bool),
+    )
+
+
+def _relative_motion(prev: jax.Array, cur: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Motion from pose prev to pose cur (both [4, 4] BEV -> world), cancellation-safe.
+
+    Returns (delta [3] = R_cur^T (t_cur - t_prev), the motion in the current frame;
+    rotation [3, 3] = R_prev^T R_cur; angle [] the rotation angle in radians).
+    """
+    r_prev, r_cur = prev[:3, :3], cur[:3, :3]
+    delta = r_cur.T @ (cur[:3, 3] - prev[:3, 3])
+    rotation = r_prev.T @ r_cur
+    # angle from the trace, written via R - I so that small angles keep their precision
+    trace_minus_3 = jnp.trace(r_prev.T @ (r_cur - r_prev))
+    cos_angle = jnp.clip(1.0 + 0.5 * trace_minus_3, -1.0, 1.0)
+    return delta, rotation, jnp.arccos(cos_angle)
+
+
+def _quaternion_wxyz(rotation: jax.Array) -> jax.Array:
+    """[3, 3] rotation -> [4] unit quaternion (w, x, y, z), w >= 0 (data.common's rule)."""
+    r = rotation
+    w = jnp.sqrt(jnp.maximum(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
+    x = jnp.sqrt(jnp.maximum(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2
+    y = jnp.sqrt(jnp.maximum(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2
+    z = jnp.sqrt(jnp.maximum(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2
+    x = jnp.copysign(x, r[2, 1] - r[1, 2])
+    y = jnp.copysign(y, r[0, 2] - r[2, 0])
+    z = jnp.copysign(z, r[1, 0] - r[0, 1])
+    q = jnp.stack([w, x, y, z])
+    return q / jnp.maximum(jnp.linalg.norm(q), 1e-12)
+
+
+def scene_continues(
+    state: BEVState, frame: dict[str, jax.Array], config: ml_collections.ConfigDict
+) -> jax.Array:
+    """[B] bool: the state is valid and this frame continues its sequence (same scene,
+    |time gap| <= max_time_gap, translation <= max_pose_jump_m, rotation <=
+    max_pose_jump_deg)."""
+    m = config.model
+    _, _, angle = jax.vmap(_relative_motion)(state.bev2global, frame["bev2global"])
+    step = state.bev2global[:, :3, 3] - frame["bev2global"][:, :3, 3]
+    distance = jnp.sqrt(jnp.sum(step * step, axis=-1))
+    gap = jnp.abs(frame["timestamp"] - state.timestamp)
+    return (
+        state.valid
+        & (frame["scene_id"] == state.scene_id)
+        & (gap <= m.max_time_gap)
+        & (distance <= m.max_pose_jump_m)
+        & (angle <= math.radians(m.max_pose_jump_deg))
+    )
+
+
+def relative_can_bus(
+    can_bus: jax.Array, prev_bev2global: jax.Array, cur_bev2global: jax.Array, continues: jax.Array
+) -> jax.Array:
+    """can_bus [B, 18] with slots 0:3 (translation delta), 3:7 (relative rotation, wxyz)
+    and 16:18 (relative yaw rad, deg) recomputed from the poses; zeros where the sequence
+    does not continue (all 18 values, as at a scene's first frame)."""
+    delta, rotation, _ = jax.vmap(_relative_motion)(prev_bev2global, cur_bev2global)
+    quaternion = jax.vmap(_quaternion_wxyz)(rotation)
+    yaw = jnp.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
+    can_bus = jnp.concatenate(
+        [delta, quaternion, can_bus[:, 7:16], yaw[:, None], jnp.degrees(yaw)[:, None]], axis=-1
+    )
+    return jnp.where(continues[:, None], can_bus, 0.0)
+
+
+def _prepare_frame(frame: dict[str, Any]) -> dict[str, jax.Array]:
+    """The model's keys with device dtypes (geometry float32)."""
+    missing = [k for k in FRAME_KEYS if k not in frame]
+    if missing:
+        raise KeyError(f"frame is missing keys {missing}; expected {FRAME_KEYS}")
+    return {
+        "images": jnp.asarray(frame["images"]),
+        "lidar2img": jnp.asarray(frame["lidar2img"], jnp.float32),
+        "bev2global": jnp.asarray(frame["bev2global"], jnp.float32),
+        "can_bus": jnp.asarray(frame["can_bus"], jnp.float32),
+        "timestamp": jnp.asarray(frame["timestamp"], jnp.float32),
+        "scene_id": jnp.asarray(frame["scene_id"], jnp.int32),
+    }
+
+
+# -------------------------------------------------------------------- frame step
+def frame_step(
+    variables: dict[str, Any],
+    state: BEVState,
+    frame: dict[str, Any],
+    *,
+    config: ml_collections.ConfigDict,
+    train: bool = False,
+    rng: jax.Array | None = None,
+    with_head: bool = True,
+) -> tuple[dict[str, Any], BEVState]:
+    """One frame of a batch of streams: (outputs, next state).
+
+    frame: batched [B, ...] FRAME_KEYS (see DESIGN.md). The history is used where
+    `scene_continues`, warped onto the current grid by `geometry.align_history` (or as is,
+    `align_history=False`); elsewhere each encoder layer uses its own query. With
+    `temporal=False` (BEVFormer-S) the state is ignored.
+
+    Returns outputs {'cls_logits' [L, B, K, 10], 'box_code' [L, B, K, 10] (SPEC 3 code,
+    centres in metres), 'bev' [B, Q, C], 'diagnostics' {'sca_overflow', 'sca_hit_pairs',
+    'history_used' [B] bool}} and the state of this frame.
+    """
+    m = config.model
+    model = build_model(config)
+    frame = _prepare_frame(frame)
+    if train and m.dropout > 0 and rng is None:
+        raise ValueError("frame_step(train=True) needs rng (dropout is on)")
+
+    continues = scene_continues(state, frame, config)
+    if not m.temporal:
+        continues = jnp.zeros_like(continues)
+    if m.align_history:
+        bev_hw = tuple(m.bev_hw)
+        history = jax.vmap(
+            lambda bev, prev, cur: geometry.align_history(bev, prev, cur, bev_hw, tuple(m.pc_range))
+        )(state.bev, state.bev2global, frame["bev2global"])
+    else:
+        history = state.bev
+    if m.can_bus_mode == "relative":
+        can_bus = relative_can_bus(
+            frame["can_bus"], state.bev2global, frame["bev2global"], continues
+        )
+    elif m.can_bus_mode == "reference":
+        can_bus = frame["can_bus"]
+    else:
+        raise ValueError(
+            f"config.model.can_bus_mode must be 'relative' or 'reference', got {m.can_bus_mode!r}"
+        )
+
+    rngs = {"dropout": rng} if (train and rng is not None) else {}
+    outputs = model.apply(
+        variables,
+        frame["images"],
+        frame["lidar2img"],
+        can_bus,
+        history,
+        continues,
+        train=train,
+        with_head=with_head,
+        rngs=rngs,
+    )
+    outputs["diagnostics"]["history_used"] = continues
+    new_state = BEVState(
+        bev=outputs["bev"],
+        bev2global=frame["bev2global"],
+        scene_id=frame["scene_id"],
+        timestamp=frame["timestamp"],
+        valid=jnp.ones_like(state.valid),
+    )
+    return outputs, new_state
+
+
+def encode_clip(
+    variables: dict[str, Any],
+    clip: dict[str, Any],
+    state: BEVState,
+    *,
+    config: ml_collections.ConfigDict,
+    train: bool = True,
+    rng: jax.Array | None = None,
+) -> tuple[dict[str, Any], BEVState]:
+    """Run a clip [B, T, ...]: frames 0..T-2 build the history (lax.scan, forward only:
+    stop_gradient, deterministic, no head), frame T-1 is the trainable frame step.
+
+    Training memory is one frame's forward + backward whatever T: the scan carries only
+    the state and nothing inside it is differentiated.
+    """
+    missing = [k for k in FRAME_KEYS if k not in clip]
+    if missing:
+        raise KeyError(f"clip is missing keys {missing}; expected {FRAME_KEYS}")
+    clip = {k: clip[k] for k in FRAME_KEYS}
+    num_frames = clip["images"].shape[1]
+    if num_frames < 1:
+        raise ValueError(f"clip must have at least one frame, got images {clip['images'].shape}")
+    frozen = jax.lax.stop_gradient(variables)
+
+    if num_frames > 1:
+        history_frames = jax.tree.map(
+            lambda x: jnp.swapaxes(jnp.asarray(x)[:, : num_frames - 1], 0, 1), clip
+        )
+
+        def history_step(carry, frame):
+            _, next_state = frame_step(
+                frozen, carry, frame, config=config, train=False, with_head=False
+            )
+            return next_state, None
+
+        state, _ = jax.lax.scan(history_step, state, history_frames)
+        state = jax.lax.stop_gradient(state)
+    last = {k: jnp.asarray(v)[:, num_frames - 1] for k, v in clip.items()}
+    return frame_step(variables, state, last, config=config, train=train, rng=rng)
+
+
+# ---------------------------------------------------------------- optimiser labels
+def param_labels(params: Any) -> Any:
+    """Same-structure pytree of 'frozen' | 'backbone' | 'head' for the optimiser.
+
+    'frozen': ResNet stem (conv1, bn1) and stage 1 (layer1_*), frozen in SPEC 1; the
+    small CNN of nano trains from scratch, so nothing of it is frozen. 'backbone': the
+    rest of the image backbone (lr x 0.1). 'head': everything else (neck, encoder, head).
+    """
+
+    tree = params.get("params", params) if hasattr(params, "get") else params
+    # Every ResNet stage 1 has >= 2 blocks; the small CNN has one block per stage.
+    is_resnet = "layer1_1" in tree.get("image_backbone", {})
+
+    def label(path, _):
+        keys = [getattr(k, "key", str(k)) for k in path]
+        if "image_backbone" not in keys:
+            return "head"
+        position = keys.index("image_backbone") + 1
+        inner = keys[position] if position < len(keys) else ""
+        if is_resnet and (inner in ("conv1", "bn1") or inner.startswith("layer1_")):
+            return "frozen"
+        return "backbone"
+
+    return jax.tree_util.tree_map_with_path(label, params)

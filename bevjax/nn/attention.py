@@ -1,0 +1,484 @@
+"""The attention modules of BEVFormer: temporal self-attention, spatial cross-attention
+(deformable, 'points' and 'global' variants), decoder deformable cross-attention and
+multi-head self-attention.
+
+Shapes: B batch, Q = H*W BEV queries (flat index row * W + col), C embed dims, N cameras,
+S = sum(h_l * w_l) feature pixels over levels, D pillar heights. All sampling goes through
+`bevjax.ops.multi_scale_deformable_attention` (the one bilinear primitive); sampling
+locations are float32 whatever the compute dtype.
+
+Parameter layouts follow the reference (Deformable-DETR / BEVFormer) so checkpoints map one
+to one: `sampling_offsets` outputs are laid out (heads, [queues,] levels, points, xy),
+`attention_weights` (heads, [queues,] levels, points); initialisation as SPEC 2.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bevjax.ops import multi_scale_deformable_attention
+
+LN_EPS = 1e-5
+_xavier = nn.initializers.xavier_uniform()
+
+
+def ring_offset_bias(num_heads: int, num_groups: int, num_points: int) -> np.ndarray:
+    """Deformable-DETR offset bias: head h points along angle 2 pi h / heads (max-abs 1),
+    point p scaled by p + 1; repeated over `num_groups` (queues x levels).
+
+    Returns [heads * groups * points * 2] in the (heads, groups, points, xy) layout.
+    """
+    thetas = np.arange(num_heads) * (2.0 * math.pi / num_heads)
+    grid = np.stack([np.cos(thetas), np.sin(thetas)], -1)
+    grid = grid / np.abs(grid).max(-1, keepdims=True)
+    grid = np.broadcast_to(grid[:, None, None, :], (num_heads, num_groups, num_points, 2))
+    grid = grid * (np.arange(num_points) + 1.0)[None, None, :, None]
+    return grid.reshape(-1).astype(np.float32)
+
+
+def _ring_bias_init(num_heads: int, num_groups: int, num_points: int):
+    def init(key, shape, dtype=jnp.float32):
+        del key
+        bias = ring_offset_bias(num_heads, num_groups, num_points)
+        if bias.shape != tuple(shape):
+            raise ValueError(f"sampling_offsets bias: expected {shape}, built {bias.shape}")
+        return jnp.asarray(bias, dtype)
+
+    return init
+
+
+def _dense(features: int, name: str, dtype, kernel_init=_xavier, bias_init=nn.initializers.zeros):
+    return nn.Dense(features, kernel_init=kernel_init, bias_init=bias_init, dtype=dtype, name=name)
+
+
+def _offset_dense(num_heads: int, num_groups: int, num_points: int, name: str, dtype):
+    return _dense(
+        num_heads * num_groups * num_points * 2,
+        name,
+        dtype,
+        kernel_init=nn.initializers.zeros,
+        bias_init=_ring_bias_init(num_heads, num_groups, num_points),
+    )
+
+
+def _weight_dense(features: int, name: str, dtype):
+    return _dense(features, name, dtype, kernel_init=nn.initializers.zeros)
+
+
+def _level_normaliser(spatial_shapes: Sequence[tuple[int, int]]) -> jax.Array:
+    """[levels, 2] = (W_l, H_l): offsets are in pixels of each level."""
+    return jnp.asarray([[w, h] for h, w in spatial_shapes], jnp.float32)
+
+
+class TemporalSelfAttention(nn.Module):
+    """Deformable self-attention over two queues: the aligned history BEV and the query.
+
+    Offsets (2 queues x heads x points x 2) and weights (2 x heads x points, softmax over
+    the points of each queue) come from concat(history, query + pos) (or query + pos only,
+    `offsets_from='query'`, paper ablation B); the two queue outputs are averaged, then
+    output projection, dropout and the residual.
+    """
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    num_points: int = 4
+    offsets_from: str = "query_and_history"
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+    num_queues = 2
+
+    @nn.compact
+    def __call__(
+        self,
+        query: jax.Array,
+        query_pos: jax.Array,
+        history: jax.Array,
+        reference_2d: jax.Array,
+        bev_hw: tuple[int, int],
+        deterministic: bool = True,
+    ) -> jax.Array:
+        """query [B, Q, C], query_pos [Q, C], history [B, Q, C] (already aligned; the query
+        itself where there is none), reference_2d [Q, 2] -> [B, Q, C]."""
+        if self.offsets_from not in ("query", "query_and_history"):
+            raise ValueError(
+                f"offsets_from must be 'query' or 'query_and_history', got {self.offsets_from!r}"
+            )
+        batch, num_query, channels = query.shape
+        heads, points, queues = self.num_heads, self.num_points, self.num_queues
+        positioned = query + query_pos[None].astype(query.dtype)
+        if self.offsets_from == "query_and_history":
+            offset_input = jnp.concatenate([history.astype(query.dtype), positioned], -1)
+        else:
+            offset_input = positioned
+
+        # Queue 0 is the history, queue 1 the current query (reference order).
+        value = jnp.stack([history.astype(query.dtype), query], axis=1)  # [B, 2, Q, C]
+        value = _dense(channels, "value_proj", self.dtype)(value)
+        value = value.reshape(batch * queues, num_query, heads, channels // heads)
+
+        offsets = _offset_dense(heads, queues, points, "sampling_offsets", self.dtype)(offset_input)
+        offsets = offsets.astype(jnp.float32).reshape(batch, num_query, heads, queues, points, 2)
+        logits = _weight_dense(heads * queues * points, "attention_weights", self.dtype)(
+            offset_input
+        )
+        logits = logits.astype(jnp.float32).reshape(batch, num_query, heads, queues, points)
+        weights = jax.nn.softmax(logits, axis=-1)
+
+        # -> [B*2, Q, heads, levels=1, points, ...]
+        offsets = offsets.transpose(0, 3, 1, 2, 4, 5).reshape(
+            batch * queues, num_query, heads, 1, points, 2
+        )
+        weights = weights.transpose(0, 3, 1, 2, 4).reshape(
+            batch * queues, num_query, heads, 1, points
+        )
+        normaliser = _level_normaliser([bev_hw])  # [1, 2]
+        locations = reference_2d.astype(jnp.float32)[None, :, None, None, None, :] + (
+            offsets / normaliser[None, None, None, :, None, :]
+        )
+        out = multi_scale_deformable_attention(value, (tuple(bev_hw),), locations, weights)
+        out = out.reshape(batch, queues, num_query, channels).mean(axis=1)
+        out = _dense(channels, "output_proj", self.dtype)(out)
+        out = nn.Dropout(self.dropout)(out, deterministic=deterministic)
+        return out + query
+
+
+def compact_hits(
+    hits: jax.Array, capacity: int
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Indices of the first `capacity` True entries of `hits` (in order), static size.
+
+    hits [Q] bool -> (indices [capacity] int32 with Q in unused slots, slot_valid [capacity]
+    bool, kept [Q] bool the hits that got a slot, overflow [] int32 hits without one).
+    """
+    num = hits.shape[0]
+    position = jnp.cumsum(hits.astype(jnp.int32)) - 1
+    kept = hits & (position < capacity)
+    target = jnp.where(kept, position, capacity)  # slot `capacity` is out of range: dropped
+    indices = jnp.full((capacity,), num, jnp.int32)
+    indices = indices.at[target].set(jnp.arange(num, dtype=jnp.int32), mode="drop")
+    total = jnp.sum(hits.astype(jnp.int32))
+    slot_valid = jnp.arange(capacity) < total
+    return indices, slot_valid, kept, jnp.maximum(total - capacity, 0)
+
+
+def _gather_queries(x: jax.Array, indices: jax.Array) -> jax.Array:
+    """x [B, Q, ...], indices [B, N, K] (Q means empty) -> [B, N, K, ...] (zeros for empty)."""
+
+    def per_batch(x_b, idx_b):
+        return jnp.take(x_b, idx_b, axis=0, mode="fill", fill_value=0)
+
+    return jax.vmap(per_batch)(x, indices)
+
+
+@flax.struct.dataclass
+class HitViews:
+    """The (query, camera) pairs spatial cross-attention works on, shared by all layers.
+
+    indices [B, N, K] int32 query of each slot (Q in empty slots), slot_valid [B, N, K]
+    bool, reference [B, N, K, D, 2] float32 projected pillar points of each slot, count
+    [B, Q] float32 number of attended views per query (at least 1), overflow [B] int32 hit
+    pairs dropped by the capacity. compacted (static): K is a capacity < Q; otherwise K = Q
+    and every query visits every camera, masked.
+    """
+
+    indices: jax.Array
+    slot_valid: jax.Array
+    reference: jax.Array
+    count: jax.Array
+    overflow: jax.Array
+    compacted: bool = flax.struct.field(pytree_node=False, default=False)
+
+
+def gather_hit_views(reference_cam: jax.Array, hit_heights: jax.Array, capacity: int) -> HitViews:
+    """reference_cam [B, N, Q, D, 2], hit_heights [B, N, Q, D] bool -> HitViews.
+
+    A query uses camera n if any of its pillar heights projects into it (its hit views).
+    capacity in (0, Q) compacts the hit queries of every (sample, camera) into `capacity`
+    slots, so the cost grows with hit pairs rather than queries x cameras; hits beyond the
+    capacity are dropped (and counted). capacity 0 (or >= Q) keeps the dense masked form.
+    """
+    batch, num_cams, num_query = hit_heights.shape[:3]
+    hits = jnp.any(hit_heights, axis=-1)  # [B, N, Q]
+    reference_cam = reference_cam.astype(jnp.float32)
+    if 0 < capacity < num_query:
+        indices, slot_valid, hits, overflow = jax.vmap(
+            jax.vmap(lambda h: compact_hits(h, capacity))
+        )(hits)
+        reference = jax.vmap(jax.vmap(lambda x, i: jnp.take(x, i, axis=0, mode="clip")))(
+            reference_cam, indices
+        )
+        overflow = jnp.sum(overflow, axis=1)
+        compacted = True
+    else:
+        indices = jnp.broadcast_to(jnp.arange(num_query, dtype=jnp.int32), hits.shape)
+        slot_valid, reference = hits, reference_cam
+        overflow = jnp.zeros((batch,), jnp.int32)
+        compacted = False
+    # Average over the views actually attended (all hit views unless over capacity).
+    count = jnp.maximum(jnp.sum(hits.astype(jnp.float32), axis=1), 1.0)
+    return HitViews(indices, slot_valid, reference, count, overflow, compacted)
+
+
+class SpatialCrossAttention(nn.Module):
+    """Each BEV query reads the camera features of its hit views; results are averaged over
+    the hit views, projected, dropped out and added to the query.
+
+    mode 'local': deformable attention, `num_points` per head per level, point p offset
+    from pillar height anchor p % D (SPEC 2). 'points': sample only the projected pillar
+    points, no learned offsets, uniform weights. 'global': vanilla multi-head attention of
+    each query over all feature pixels of each hit view.
+
+    The hit views come compacted (or dense) from `gather_hit_views`, see there.
+    """
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    num_levels: int = 1
+    num_points: int = 8
+    mode: str = "local"
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self,
+        query: jax.Array,
+        features: jax.Array,
+        spatial_shapes: Sequence[tuple[int, int]],
+        views: HitViews,
+        deterministic: bool = True,
+    ) -> jax.Array:
+        """query [B, Q, C]; features [B, N, S, C] (camera and level embeddings added);
+        views: the hit views of `gather_hit_views` (shared by all layers) -> [B, Q, C]."""
+        if self.mode not in ("local", "points", "global"):
+            raise ValueError(f"sca mode must be 'local', 'points' or 'global', got {self.mode!r}")
+        batch, num_query, channels = query.shape
+        num_cams, num_pixels = features.shape[1], features.shape[2]
+        spatial_shapes = tuple(tuple(int(s) for s in hw) for hw in spatial_shapes)
+        if len(spatial_shapes) != self.num_levels:
+            raise ValueError(f"expected {self.num_levels} feature levels, got {spatial_shapes}")
+        compacted = views.compacted
+        indices, slot_valid, reference = views.indices, views.slot_valid, views.reference
+        slots = indices.shape[-1]
+        depth = reference.shape[-2]
+        heads = self.num_heads
+        head_dims = channels // heads
+
+        if self.mode == "global":
+            out = _global_attention(
+                PackedInProjection(channels, self.dtype, name="in_proj"),
+                query,
+                features,
+                indices if compacted else None,
+                heads,
+            )  # [B, N, K, C]
+        else:
+            value = _dense(channels, "value_proj", self.dtype)(features)
+            value = value.reshape(batch * num_cams, num_pixels, heads, head_dims)
+            levels = self.num_levels
+            if self.mode == "local":
+                points = self.num_points
+                if points % depth:
+                    raise ValueError(f"num_points ({points}) must be a multiple of D ({depth})")
+                offsets = _offset_dense(heads, levels, points, "sampling_offsets", self.dtype)(
+                    query
+                )
+                logits = _weight_dense(heads * levels * points, "attention_weights", self.dtype)(
+                    query
+                )
+                # Offsets and weights depend only on the query: compute once, gather per view.
+                offsets = offsets.astype(jnp.float32).reshape(
+                    batch, num_query, heads, levels, points, 2
+                )
+                weights = jax.nn.softmax(
+                    logits.astype(jnp.float32).reshape(batch, num_query, heads, levels * points),
+                    axis=-1,
+                ).reshape(batch, num_query, heads, levels, points)
+                if compacted:
+                    offsets = _gather_queries(offsets, indices)
+                    weights = _gather_queries(weights, indices)
+                else:
+                    offsets = jnp.broadcast_to(
+                        offsets[:, None], (batch, num_cams, *offsets.shape[1:])
+                    )
+                    weights = jnp.broadcast_to(
+                        weights[:, None], (batch, num_cams, *weights.shape[1:])
+                    )
+                normaliser = _level_normaliser(spatial_shapes)  # [L, 2]
+                offsets = offsets / normaliser[None, None, None, None, :, None, :]
+                # point p = a * D + z is anchored at height z.
+                offsets = offsets.reshape(
+                    batch, num_cams, slots, heads, levels, points // depth, depth, 2
+                )
+                locations = reference[:, :, :, None, None, None, :, :] + offsets
+                locations = locations.reshape(batch, num_cams, slots, heads, levels, points, 2)
+            else:  # 'points': the projected pillar points themselves, uniform weights
+                points = depth
+                locations = jnp.broadcast_to(
+                    reference[:, :, :, None, None, :, :],
+                    (batch, num_cams, slots, heads, levels, points, 2),
+                )
+                weights = jnp.full(
+                    (batch, num_cams, slots, heads, levels, points), 1.0 / (levels * points)
+                )
+            out = multi_scale_deformable_attention(
+                value,
+                spatial_shapes,
+                locations.reshape(batch * num_cams, slots, heads, levels, points, 2),
+                weights.reshape(batch * num_cams, slots, heads, levels, points),
+            )
+            out = out.reshape(batch, num_cams, slots, channels)
+
+        out = jnp.where(slot_valid[..., None], out, jnp.zeros((), out.dtype))
+        if compacted:
+            accumulated = jax.vmap(
+                lambda o, i: (
+                    jnp.zeros((num_query, channels), jnp.float32)
+                    .at[i.reshape(-1)]
+                    .add(o.reshape(-1, channels).astype(jnp.float32), mode="drop")
+                )
+            )(out, indices)
+        else:
+            accumulated = jnp.sum(out.astype(jnp.float32), axis=1)
+        averaged = (accumulated / views.count[..., None]).astype(self.dtype)
+        averaged = _dense(channels, "output_proj", self.dtype)(averaged)
+        averaged = nn.Dropout(self.dropout)(averaged, deterministic=deterministic)
+        return averaged + query
+
+
+def _global_attention(in_proj, query, features, indices, heads):
+    """Multi-head attention of each (compacted) query over all pixels of each view.
+
+    query [B, Q, C], features [B, N, S, C], indices [B, N, K] or None (all queries)
+    -> [B, N, K, C].
+    """
+    batch, num_query, channels = query.shape
+    q, _, _ = in_proj(query, None, None)
+    _, k, v = in_proj(None, features, features)
+    if indices is not None:
+        q = _gather_queries(q, indices)  # [B, N, K, C]
+    else:
+        q = jnp.broadcast_to(q[:, None], (batch, features.shape[1], num_query, channels))
+
+    def split(x):
+        return x.reshape(*x.shape[:-1], heads, channels // heads)
+
+    attended = nn.dot_product_attention(split(q), split(k), split(v))
+    return attended.reshape(*q.shape[:-1], channels)
+
+
+class PackedInProjection(nn.Module):
+    """q | k | v projections packed in one [C, 3C] kernel (torch `in_proj_weight` order)."""
+
+    embed_dims: int = 256
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, q_in, k_in, v_in):
+        c = self.embed_dims
+        kernel = self.param("kernel", _xavier, (c, 3 * c))
+        bias = self.param("bias", nn.initializers.zeros, (3 * c,))
+
+        def project(x, part):
+            if x is None:
+                return None
+            w = kernel[:, part * c : (part + 1) * c].astype(self.dtype)
+            b = bias[part * c : (part + 1) * c].astype(self.dtype)
+            out = jnp.einsum("...i,io->...o", x.astype(self.dtype), w)
+            return out + b.reshape((1,) * (out.ndim - 1) + (c,))
+
+        return project(q_in, 0), project(k_in, 1), project(v_in, 2)
+
+
+class MultiHeadSelfAttention(nn.Module):
+    """torch nn.MultiheadAttention as mmcv uses it: q = k = x + pos, v = x; residual."""
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, pos: jax.Array, deterministic: bool = True) -> jax.Array:
+        """x [B, Q, C], pos [B, Q, C] -> [B, Q, C]."""
+        c, heads = self.embed_dims, self.num_heads
+        positioned = x + pos
+        q, k, v = PackedInProjection(c, self.dtype, name="in_proj")(positioned, positioned, x)
+        split = lambda t: t.reshape(*t.shape[:-1], heads, c // heads)  # noqa: E731
+        out = nn.dot_product_attention(split(q), split(k), split(v))
+        out = out.reshape(*x.shape[:-1], c)
+        out = _dense(c, "out_proj", self.dtype)(out)
+        out = nn.Dropout(self.dropout)(out, deterministic=deterministic)
+        return out + x
+
+
+class DecoderCrossAttention(nn.Module):
+    """Deformable cross-attention of object queries on the BEV (one level).
+
+    query [B, Q, C] + pos predicts offsets and weights around reference [B, Q, 2]; value is
+    the BEV [B, H*W, C]; output projection, dropout, residual.
+    """
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    num_points: int = 4
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self,
+        query: jax.Array,
+        query_pos: jax.Array,
+        bev: jax.Array,
+        bev_hw: tuple[int, int],
+        reference: jax.Array,
+        deterministic: bool = True,
+    ) -> jax.Array:
+        batch, num_query, channels = query.shape
+        heads, points = self.num_heads, self.num_points
+        positioned = query + query_pos
+        value = _dense(channels, "value_proj", self.dtype)(bev.astype(self.dtype))
+        value = value.reshape(batch, bev.shape[1], heads, channels // heads)
+        offsets = _offset_dense(heads, 1, points, "sampling_offsets", self.dtype)(positioned)
+        offsets = offsets.astype(jnp.float32).reshape(batch, num_query, heads, 1, points, 2)
+        logits = _weight_dense(heads * points, "attention_weights", self.dtype)(positioned)
+        weights = jax.nn.softmax(
+            logits.astype(jnp.float32).reshape(batch, num_query, heads, points), axis=-1
+        ).reshape(batch, num_query, heads, 1, points)
+        normaliser = _level_normaliser([bev_hw])
+        locations = reference.astype(jnp.float32)[:, :, None, None, None, :] + (
+            offsets / normaliser[None, None, None, :, None, :]
+        )
+        out = multi_scale_deformable_attention(value, (tuple(bev_hw),), locations, weights)
+        out = _dense(channels, "output_proj", self.dtype)(out)
+        out = nn.Dropout(self.dropout)(out, deterministic=deterministic)
+        return out + query
+
+
+class FeedForward(nn.Module):
+    """Linear -> ReLU -> dropout -> Linear -> dropout, + residual (mmcv FFN)."""
+
+    embed_dims: int = 256
+    hidden_dims: int = 512
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
+        h = nn.relu(_dense(self.hidden_dims, "linear1", self.dtype)(x))
+        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = _dense(self.embed_dims, "linear2", self.dtype)(h)
+        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        return x + h
+
+
+def layer_norm(name: str, dtype) -> nn.LayerNorm:
+    return nn.LayerNorm(epsilon=LN_EPS, dtype=dtype, name=name)

@@ -1,0 +1,205 @@
+"""Image backbones: ResNet-18/50/101 (pytorch and caffe style) and a small CNN for tests.
+
+Layout follows the reference (mmdet ResNet) one to one so a PyTorch checkpoint maps onto the
+parameter tree: `conv1`/`bn1` (the stem), then `layer{s}_{b}` blocks with `conv1..3`,
+`bn1..3` and `downsample_conv`/`downsample_bn`. Numerics of SPEC 8: BatchNorm eps 1e-5 with
+frozen running statistics (kept in the 'batch_stats' collection and never updated), explicit
+symmetric padding as PyTorch pads, a 7x7/2 stem conv -> BN -> ReLU -> 3x3/2 max-pool with
+padding 1. Caffe-style bottlenecks put the stride on the first 1x1 conv, pytorch-style ones
+on the 3x3.
+
+Feature maps are NHWC: images [B, H, W, 3] -> features [B, H/s, W/s, C] for the stages named
+by `out_indices` (0-based: 0 = C2 at stride 4, ..., 3 = C5 at stride 32).
+
+DCNv2 in stages 3-4 (small/base) is not built yet: its place is `Bottleneck.conv2`, which
+would read the same bilinear sampler as the attention (`bevjax.ops.bilinear_sample`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+BN_EPS = 1e-5
+
+# torchvision / mmdet initialise convs with Kaiming normal (fan_out, ReLU gain).
+_conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+RESNET_STAGE_BLOCKS = {18: (2, 2, 2, 2), 50: (3, 4, 6, 3), 101: (3, 4, 23, 3)}
+
+
+def _conv(features: int, kernel: int, stride: int, name: str, dtype, use_bias: bool = False):
+    """A conv with PyTorch's symmetric padding (kernel // 2 on each side)."""
+    pad = kernel // 2
+    return nn.Conv(
+        features,
+        (kernel, kernel),
+        strides=(stride, stride),
+        padding=((pad, pad), (pad, pad)),
+        use_bias=use_bias,
+        kernel_init=_conv_init,
+        dtype=dtype,
+        name=name,
+    )
+
+
+def _frozen_bn(name: str, dtype, scale_init=nn.initializers.ones):
+    # Running statistics only (never batch statistics): the reference trains with norm_eval.
+    return nn.BatchNorm(
+        use_running_average=True, epsilon=BN_EPS, dtype=dtype, scale_init=scale_init, name=name
+    )
+
+
+class BasicBlock(nn.Module):
+    """ResNet-18/34 block: 3x3 (stride) -> BN -> ReLU -> 3x3 -> BN, + identity, ReLU."""
+
+    planes: int
+    stride: int = 1
+    downsample: bool = False
+    dtype: jnp.dtype = jnp.float32
+    expansion = 1
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        identity = x
+        out = _conv(self.planes, 3, self.stride, "conv1", self.dtype)(x)
+        out = nn.relu(_frozen_bn("bn1", self.dtype)(out))
+        out = _conv(self.planes, 3, 1, "conv2", self.dtype)(out)
+        out = _frozen_bn("bn2", self.dtype)(out)
+        if self.downsample:
+            identity = _conv(self.planes, 1, self.stride, "downsample_conv", self.dtype)(x)
+            identity = _frozen_bn("downsample_bn", self.dtype)(identity)
+        return nn.relu(out + identity)
+
+
+class Bottleneck(nn.Module):
+    """ResNet-50/101 block: 1x1 -> 3x3 -> 1x1 (x4 channels), + identity, ReLU.
+
+    style 'pytorch' strides the 3x3 conv, 'caffe' strides the first 1x1 conv.
+    """
+
+    planes: int
+    stride: int = 1
+    downsample: bool = False
+    style: str = "pytorch"
+    dcn: bool = False
+    dtype: jnp.dtype = jnp.float32
+    expansion = 4
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if self.style not in ("pytorch", "caffe"):
+            raise ValueError(f"style must be 'pytorch' or 'caffe', got {self.style!r}")
+        if self.dcn:
+            raise NotImplementedError("DCNv2 bottlenecks (conv2) are not implemented yet")
+        stride_1x1, stride_3x3 = (self.stride, 1) if self.style == "caffe" else (1, self.stride)
+        identity = x
+        out = _conv(self.planes, 1, stride_1x1, "conv1", self.dtype)(x)
+        out = nn.relu(_frozen_bn("bn1", self.dtype)(out))
+        out = _conv(self.planes, 3, stride_3x3, "conv2", self.dtype)(out)
+        out = nn.relu(_frozen_bn("bn2", self.dtype)(out))
+        out = _conv(self.planes * 4, 1, 1, "conv3", self.dtype)(out)
+        out = _frozen_bn("bn3", self.dtype)(out)
+        if self.downsample:
+            identity = _conv(self.planes * 4, 1, self.stride, "downsample_conv", self.dtype)(x)
+            identity = _frozen_bn("downsample_bn", self.dtype)(identity)
+        return nn.relu(out + identity)
+
+
+class ResNet(nn.Module):
+    """ResNet-18/50/101 returning the stages in `out_indices` (0 = C2 ... 3 = C5).
+
+    images [B, H, W, 3] (already normalised) -> list of [B, H/s, W/s, C_s].
+    """
+
+    depth: int = 50
+    style: str = "pytorch"
+    out_indices: Sequence[int] = (3,)
+    dcn_stages: Sequence[bool] = (False, False, False, False)
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> list[jax.Array]:
+        if self.depth not in RESNET_STAGE_BLOCKS:
+            raise ValueError(f"depth must be one of {tuple(RESNET_STAGE_BLOCKS)}, got {self.depth}")
+        block_cls = BasicBlock if self.depth < 50 else Bottleneck
+        x = _conv(64, 7, 2, "conv1", self.dtype)(images.astype(self.dtype))
+        x = nn.relu(_frozen_bn("bn1", self.dtype)(x))
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        in_channels = 64
+        outputs = []
+        for stage, num_blocks in enumerate(RESNET_STAGE_BLOCKS[self.depth]):
+            planes = 64 * 2**stage
+            for block in range(num_blocks):
+                stride = 2 if (block == 0 and stage > 0) else 1
+                out_channels = planes * block_cls.expansion
+                kwargs = {}
+                if block_cls is Bottleneck:
+                    kwargs = {"style": self.style, "dcn": bool(self.dcn_stages[stage])}
+                x = block_cls(
+                    planes,
+                    stride=stride,
+                    downsample=block == 0 and (stride != 1 or in_channels != out_channels),
+                    dtype=self.dtype,
+                    name=f"layer{stage + 1}_{block}",
+                    **kwargs,
+                )(x)
+                in_channels = out_channels
+            if stage in self.out_indices:
+                outputs.append(x)
+        return outputs
+
+
+class SmallCNN(nn.Module):
+    """A few strided BasicBlocks for tests and the CPU demo (nano preset).
+
+    images [B, H, W, 3] -> [[B, H/2^k, W/2^k, widths[-1]]] with k = len(widths) (one level).
+    """
+
+    widths: Sequence[int] = (16, 32, 64, 128)
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> list[jax.Array]:
+        x = _conv(self.widths[0], 3, 2, "conv1", self.dtype)(images.astype(self.dtype))
+        x = nn.relu(_frozen_bn("bn1", self.dtype)(x))
+        for stage, width in enumerate(self.widths[1:]):
+            x = BasicBlock(
+                width, stride=2, downsample=True, dtype=self.dtype, name=f"layer{stage + 1}_0"
+            )(x)
+        return [x]
+
+
+def build_backbone(
+    name: str,
+    *,
+    style: str = "pytorch",
+    out_indices: Sequence[int] = (3,),
+    dcn: bool = False,
+    cnn_widths: Sequence[int] = (16, 32, 64, 128),
+    dtype: jnp.dtype = jnp.float32,
+) -> nn.Module:
+    """'resnet18' | 'resnet50' | 'resnet101' | 'cnn' -> the backbone module."""
+    if name == "cnn":
+        return SmallCNN(widths=tuple(cnn_widths), dtype=dtype)
+    if name.startswith("resnet") and name[6:].isdigit():
+        dcn_stages = (False, False, dcn, dcn)
+        return ResNet(
+            depth=int(name[6:]),
+            style=style,
+            out_indices=tuple(out_indices),
+            dcn_stages=dcn_stages,
+            dtype=dtype,
+        )
+    raise ValueError(f"backbone must be 'resnet18', 'resnet50', 'resnet101' or 'cnn', got {name!r}")
+
+
+def backbone_channels(name: str, out_indices: Sequence[int], cnn_widths: Sequence[int]) -> tuple:
+    """Channels of each returned feature level (for documentation and checks)."""
+    if name == "cnn":
+        return (cnn_widths[-1],)
+    expansion = 1 if name == "resnet18" else 4
+    return tuple(64 * 2**i * expansion for i in out_indices)

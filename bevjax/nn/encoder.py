@@ -1,0 +1,202 @@
+"""The BEV encoder: learned BEV queries, learned positional encoding, CAN-bus MLP, and
+`num_layers` encoder layers (TSA -> LN -> SCA -> LN -> FFN -> LN, post-norm; SPEC 2).
+
+Shapes: B batch, N cameras, Q = H*W BEV queries (flat index row * W + col), C embed dims,
+D pillar heights, L feature levels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from bevjax import geometry
+from bevjax.nn.attention import (
+    FeedForward,
+    HitViews,
+    SpatialCrossAttention,
+    TemporalSelfAttention,
+    gather_hit_views,
+    layer_norm,
+)
+
+
+class EncoderLayer(nn.Module):
+    """One BEVFormer layer: bev [B, Q, C] -> [B, Q, C]."""
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    tsa_points: int = 4
+    sca_points: int = 8
+    num_levels: int = 1
+    sca_mode: str = "local"
+    offsets_from: str = "query_and_history"
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self,
+        query: jax.Array,
+        query_pos: jax.Array,
+        history: jax.Array,
+        history_valid: jax.Array,
+        reference_2d: jax.Array,
+        bev_hw: tuple[int, int],
+        features: jax.Array,
+        spatial_shapes: Sequence[tuple[int, int]],
+        views: HitViews,
+        deterministic: bool = True,
+    ) -> jax.Array:
+        """query [B, Q, C], query_pos [Q, C], history [B, Q, C] aligned previous BEV,
+        history_valid [B] bool (False: the history is this layer's query, as at a scene's
+        first frame), reference_2d [Q, 2], features [B, N, S, C], views: the hit views."""
+        c = self.embed_dims
+        history = jnp.where(history_valid[:, None, None], history.astype(query.dtype), query)
+        x = TemporalSelfAttention(
+            c,
+            self.num_heads,
+            self.tsa_points,
+            self.offsets_from,
+            self.dropout,
+            self.dtype,
+            name="temporal_self_attn",
+        )(query, query_pos, history, reference_2d, bev_hw, deterministic)
+        x = layer_norm("norm1", self.dtype)(x)
+        x = SpatialCrossAttention(
+            c,
+            self.num_heads,
+            self.num_levels,
+            self.sca_points,
+            self.sca_mode,
+            self.dropout,
+            self.dtype,
+            name="spatial_cross_attn",
+        )(x, features, spatial_shapes, views, deterministic)
+        x = layer_norm("norm2", self.dtype)(x)
+        x = FeedForward(c, self.ffn_dims, self.dropout, self.dtype, name="ffn")(x, deterministic)
+        return layer_norm("norm3", self.dtype)(x)
+
+
+class BEVEncoder(nn.Module):
+    """Camera features + history -> BEV features [B, H*W, C] and diagnostics."""
+
+    bev_hw: tuple[int, int] = (50, 50)
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    num_layers: int = 3
+    num_levels: int = 1
+    num_cams: int = 6
+    tsa_points: int = 4
+    sca_points: int = 8
+    num_pillar_heights: int = 4
+    sca_mode: str = "local"
+    sca_capacity: int = 0
+    offsets_from: str = "query_and_history"
+    pc_range: Sequence[float] = geometry.PC_RANGE
+    image_hw: tuple[int, int] = (480, 800)
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self,
+        features: Sequence[jax.Array],
+        lidar2img: jax.Array,
+        can_bus: jax.Array,
+        history: jax.Array,
+        history_valid: jax.Array,
+        deterministic: bool = True,
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """features: L levels [B, N, h_l, w_l, C]; lidar2img [B, N, 4, 4]; can_bus [B, 18];
+        history [B, H*W, C] (aligned previous BEV); history_valid [B] bool.
+
+        Returns bev [B, H*W, C] (compute dtype) and diagnostics {'sca_overflow': [B] int32,
+        'sca_hit_pairs': [B] int32}.
+        """
+        bev_h, bev_w = self.bev_hw
+        c = self.embed_dims
+        num_query = bev_h * bev_w
+        batch = lidar2img.shape[0]
+        if len(features) != self.num_levels:
+            raise ValueError(f"expected {self.num_levels} feature levels, got {len(features)}")
+
+        bev_queries = self.param("bev_embedding", nn.initializers.normal(1.0), (num_query, c))
+        # Learned positional encoding: concat(column table, row table), uniform(0, 1) init.
+        row_table = self.param("positional_row", nn.initializers.uniform(1.0), (bev_h, c // 2))
+        col_table = self.param("positional_col", nn.initializers.uniform(1.0), (bev_w, c // 2))
+        query_pos = jnp.concatenate(
+            [
+                jnp.broadcast_to(col_table[None, :, :], (bev_h, bev_w, c // 2)),
+                jnp.broadcast_to(row_table[:, None, :], (bev_h, bev_w, c // 2)),
+            ],
+            axis=-1,
+        ).reshape(num_query, c)
+
+        xavier = nn.initializers.xavier_uniform()
+        ego = nn.Dense(c // 2, kernel_init=xavier, dtype=self.dtype, name="can_bus_mlp_0")(
+            can_bus.astype(self.dtype)
+        )
+        ego = nn.Dense(c, kernel_init=xavier, dtype=self.dtype, name="can_bus_mlp_1")(nn.relu(ego))
+        ego = layer_norm("can_bus_norm", self.dtype)(nn.relu(ego))  # [B, C]
+        query = bev_queries[None].astype(self.dtype) + ego[:, None, :]
+
+        level_embeds = self.param("level_embeds", nn.initializers.normal(1.0), (self.num_levels, c))
+        cams_embeds = self.param("cams_embeds", nn.initializers.normal(1.0), (self.num_cams, c))
+        flat, spatial_shapes = [], []
+        for level, feat in enumerate(features):
+            _, n, h, w, _ = feat.shape
+            if n != self.num_cams:
+                raise ValueError(f"features[{level}] has {n} cameras, expected {self.num_cams}")
+            spatial_shapes.append((h, w))
+            feat = feat.reshape(batch, n, h * w, c).astype(self.dtype)
+            feat = feat + cams_embeds[None, :, None, :].astype(self.dtype)
+            feat = feat + level_embeds[level][None, None, None, :].astype(self.dtype)
+            flat.append(feat)
+        features_flat = jnp.concatenate(flat, axis=2)  # [B, N, S, C]
+
+        # Geometry in float32: pillar points projected into every camera of every sample.
+        depth = self.num_pillar_heights
+        with jax.ensure_compile_time_eval():  # static grid: constants, not traced ops
+            pillars = geometry.pillar_points(bev_h, bev_w, self.pc_range, depth).reshape(-1, 3)
+            reference_2d = geometry.reference_points_2d(bev_h, bev_w)
+        uv, valid = jax.vmap(lambda l2i: geometry.project_to_cameras(pillars, l2i, self.image_hw))(
+            lidar2img.astype(jnp.float32)
+        )
+        reference_cam = uv.reshape(batch, self.num_cams, num_query, depth, 2)
+        hit_heights = valid.reshape(batch, self.num_cams, num_query, depth)
+        # The hit masks are the same in every layer: compact them once.
+        views = gather_hit_views(reference_cam, hit_heights, self.sca_capacity)
+
+        for layer in range(self.num_layers):
+            query = EncoderLayer(
+                c,
+                self.num_heads,
+                self.ffn_dims,
+                self.tsa_points,
+                self.sca_points,
+                self.num_levels,
+                self.sca_mode,
+                self.offsets_from,
+                self.dropout,
+                self.dtype,
+                name=f"layers_{layer}",
+            )(
+                query,
+                query_pos,
+                history,
+                history_valid,
+                reference_2d,
+                (bev_h, bev_w),
+                features_flat,
+                spatial_shapes,
+                views,
+                deterministic,
+            )
+        hit_pairs = jnp.sum(jnp.any(hit_heights, axis=-1).astype(jnp.int32), axis=(1, 2))
+        return query, {"sca_overflow": views.overflow, "sca_hit_pairs": hit_pairs}

@@ -1,0 +1,184 @@
+"""Detection head (SPEC 3): a DETR decoder over the BEV with iterative box refinement,
+and the NMS-free top-K decode to the detection contract.
+
+Object queries come from one (Q, 2C) table: the first C columns are the positional part,
+the rest the content. The initial reference point is sigmoid(Linear(C -> 3)(positional)).
+Each decoder layer (self-attention -> LN -> deformable cross-attention on the BEV at the
+reference (x, y) -> LN -> FFN -> LN) has its own classification and regression branch;
+after every layer the reference is refined in logit space and stop-gradiented.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from bevjax import geometry
+from bevjax.nn.attention import (
+    DecoderCrossAttention,
+    FeedForward,
+    MultiHeadSelfAttention,
+    layer_norm,
+)
+
+LOGIT_EPS = 1e-5
+# Focal-loss prior: sigmoid(bias) = 0.01 at initialisation.
+CLS_BIAS_INIT = -4.59511985013459
+
+
+def inverse_sigmoid(x: jax.Array, eps: float = LOGIT_EPS) -> jax.Array:
+    """logit(x) with x clamped to [eps, 1 - eps] (the reference `inverse_sigmoid`)."""
+    x = jnp.clip(x, 0.0, 1.0)
+    return jnp.log(jnp.maximum(x, eps) / jnp.maximum(1.0 - x, eps))
+
+
+class DecoderLayer(nn.Module):
+    """query [B, Q, C], pos [B, Q, C], bev [B, H*W, C], reference [B, Q, 2] -> [B, Q, C]."""
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    num_points: int = 4
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, query, pos, bev, bev_hw, reference, deterministic=True):
+        c = self.embed_dims
+        x = MultiHeadSelfAttention(c, self.num_heads, self.dropout, self.dtype, name="self_attn")(
+            query, pos, deterministic
+        )
+        x = layer_norm("norm1", self.dtype)(x)
+        x = DecoderCrossAttention(
+            c, self.num_heads, self.num_points, self.dropout, self.dtype, name="cross_attn"
+        )(x, pos, bev, bev_hw, reference, deterministic)
+        x = layer_norm("norm2", self.dtype)(x)
+        x = FeedForward(c, self.ffn_dims, self.dropout, self.dtype, name="ffn")(x, deterministic)
+        return layer_norm("norm3", self.dtype)(x)
+
+
+class ClassBranch(nn.Module):
+    """Linear, LN, ReLU, Linear, LN, ReLU, Linear(num_classes)."""
+
+    embed_dims: int = 256
+    num_classes: int = 10
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        for i in range(2):
+            x = nn.Dense(self.embed_dims, dtype=self.dtype, name=f"linear{i}")(x)
+            x = nn.relu(layer_norm(f"norm{i}", self.dtype)(x))
+        bias_init = nn.initializers.constant(CLS_BIAS_INIT)
+        return nn.Dense(self.num_classes, bias_init=bias_init, dtype=self.dtype, name="logits")(x)
+
+
+class RegressionBranch(nn.Module):
+    """Linear, ReLU, Linear, ReLU, Linear(code_size)."""
+
+    embed_dims: int = 256
+    code_size: int = 10
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        for i in range(2):
+            x = nn.relu(nn.Dense(self.embed_dims, dtype=self.dtype, name=f"linear{i}")(x))
+        return nn.Dense(self.code_size, dtype=self.dtype, name="code")(x)
+
+
+class DetectionHead(nn.Module):
+    """bev [B, H*W, C] -> cls_logits [L, B, Q, classes], box_code [L, B, Q, 10] (float32).
+
+    box_code holds the SPEC 3 code with centres (cx, cy, cz) in metres: sigmoid of
+    (regression + logit(reference)) scaled to `pc_range`; sizes are log sizes; velocities
+    per second as regressed.
+    """
+
+    num_queries: int = 900
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    num_layers: int = 6
+    num_points: int = 4
+    num_classes: int = 10
+    pc_range: Sequence[float] = geometry.PC_RANGE
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, bev: jax.Array, bev_hw: tuple[int, int], deterministic: bool = True):
+        batch = bev.shape[0]
+        c, q = self.embed_dims, self.num_queries
+        table = self.param("query_embedding", nn.initializers.normal(1.0), (q, 2 * c))
+        query_pos = jnp.broadcast_to(table[None, :, :c], (batch, q, c)).astype(self.dtype)
+        query = jnp.broadcast_to(table[None, :, c:], (batch, q, c)).astype(self.dtype)
+        reference = nn.Dense(
+            3,
+            kernel_init=nn.initializers.xavier_uniform(),
+            bias_init=nn.initializers.zeros,
+            name="reference_points",
+        )(table[:, :c])
+        reference = jnp.broadcast_to(jax.nn.sigmoid(reference)[None], (batch, q, 3))
+
+        lo = jnp.asarray(self.pc_range[:3], jnp.float32)
+        extent = jnp.asarray(self.pc_range[3:], jnp.float32) - lo
+        all_logits, all_codes = [], []
+        for layer in range(self.num_layers):
+            query = DecoderLayer(
+                c,
+                self.num_heads,
+                self.ffn_dims,
+                self.num_points,
+                self.dropout,
+                self.dtype,
+                name=f"layers_{layer}",
+            )(query, query_pos, bev, bev_hw, reference[..., :2], deterministic)
+            logits = ClassBranch(c, self.num_classes, self.dtype, name=f"cls_branches_{layer}")(
+                query
+            )
+            code = RegressionBranch(c, 10, self.dtype, name=f"reg_branches_{layer}")(query)
+            code = code.astype(jnp.float32)
+            # Refine in logit space: code slots (0, 1) move (x, y), slot 4 moves z.
+            centre_logit = jnp.stack([code[..., 0], code[..., 1], code[..., 4]], -1)
+            centre = jax.nn.sigmoid(centre_logit + inverse_sigmoid(reference))  # [B, Q, 3]
+            metres = centre * extent[None, None, :] + lo[None, None, :]
+            code = jnp.concatenate(
+                [metres[..., :2], code[..., 2:4], metres[..., 2:3], code[..., 5:]], axis=-1
+            )
+            all_logits.append(logits.astype(jnp.float32))
+            all_codes.append(code)
+            reference = jax.lax.stop_gradient(centre)
+        return jnp.stack(all_logits), jnp.stack(all_codes)
+
+
+def decode_detections(
+    cls_logits: jax.Array,
+    box_code: jax.Array,
+    max_detections: int = 300,
+    post_center_range: Sequence[float] = geometry.POST_CENTER_RANGE,
+) -> dict[str, jax.Array]:
+    """NMS-free decode of one layer's outputs (use the last).
+
+    cls_logits [B, Q, classes], box_code [B, Q, 10] -> boxes [B, K, 9], scores [B, K],
+    labels [B, K] int32, valid [B, K] bool with K = min(max_detections, Q * classes): the top
+    K sigmoid scores over queries x classes (label = index % classes, query = index //
+    classes); valid marks centres inside `post_center_range`.
+    """
+    batch, num_queries, num_classes = cls_logits.shape
+    k = min(max_detections, num_queries * num_classes)
+    scores = jax.nn.sigmoid(cls_logits.astype(jnp.float32)).reshape(batch, -1)
+    top_scores, top_index = jax.lax.top_k(scores, k)
+    labels = (top_index % num_classes).astype(jnp.int32)
+    query_index = top_index // num_classes
+    codes = jnp.take_along_axis(box_code.astype(jnp.float32), query_index[..., None], axis=1)
+    boxes = geometry.decode_boxes(codes)
+    lo = jnp.asarray(post_center_range[:3], jnp.float32)
+    hi = jnp.asarray(post_center_range[3:], jnp.float32)
+    valid = jnp.all(
+        (boxes[..., :3] >= lo[None, None]) & (boxes[..., :3] <= hi[None, None]), axis=-1
+    )
+    return {"boxes": boxes, "scores": top_scores, "labels": labels, "valid": valid}

@@ -1,0 +1,177 @@
+"""The importable inference API: parameters, state and a jitted streaming predict.
+
+    variables = init_params(config, jax.random.key(0))
+    state = init_state(config, batch_size=1)
+    predict = make_predict_fn(config)
+    for frame in frames:                      # batched [B, ...] frame dicts (DESIGN.md)
+        detections, state = predict(variables, state, frame)
+
+`predict` checks the frame's keys, shapes and dtypes before tracing (also the per-example
+shapes when it runs under `jax.vmap` or inside a caller's `lax.scan`) and raises a
+ValueError / KeyError that names the key and the expected shape.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from bevjax import model as model_lib
+from bevjax.model import FRAME_KEYS, BEVState
+from bevjax.nn.heads import decode_detections
+
+Detections = dict[str, jax.Array]
+
+
+def _dummy_inputs(config: ml_collections.ConfigDict, batch_size: int = 1):
+    m = config.model
+    height, width = m.image_hw
+    num_query = m.bev_hw[0] * m.bev_hw[1]
+    return (
+        jnp.zeros((batch_size, m.num_cams, height, width, 3), jnp.uint8),
+        jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (batch_size, m.num_cams, 4, 4)),
+        jnp.zeros((batch_size, 18), jnp.float32),
+        jnp.zeros((batch_size, num_query, m.embed_dims), jnp.float32),
+        jnp.zeros((batch_size,), bool),
+    )
+
+
+def init_params(config: ml_collections.ConfigDict, rng: jax.Array | int) -> dict[str, Any]:
+    """Fresh variables {'params': ..., 'batch_stats': ...} of `config.model`.
+
+    Cheap to inspect without allocating: `jax.eval_shape(lambda r: init_params(config, r),
+    jax.random.key(0))`.
+    """
+    if isinstance(rng, int):
+        rng = jax.random.key(rng)
+    model = model_lib.build_model(config)
+
+    def init(key):
+        # Draw the initial values with XLA's RngBitGenerator seeded from `key`: compiling
+        # threefry for every parameter shape costs ~3x the model's own compile on CPU.
+        # Deterministic for a given key on a given backend.
+        seed = jax.random.bits(key, (4,), jnp.uint32)
+        fast_key = jax.random.wrap_key_data(seed, impl="rbg")
+        return model.init({"params": fast_key}, *_dummy_inputs(config), train=False)
+
+    return jax.jit(init)(rng)
+
+
+def init_state(config: ml_collections.ConfigDict, batch_size: int) -> BEVState:
+    """An empty history state (valid False) for `batch_size` streams."""
+    return model_lib.init_state(config, batch_size)
+
+
+def _expected_shapes(config: ml_collections.ConfigDict, batch: int) -> dict[str, tuple]:
+    m = config.model
+    height, width = m.image_hw
+    n = m.num_cams
+    return {
+        "images": (batch, n, height, width, 3),
+        "lidar2img": (batch, n, 4, 4),
+        "bev2global": (batch, 4, 4),
+        "can_bus": (batch, 18),
+        "timestamp": (batch,),
+        "scene_id": (batch,),
+    }
+
+
+def _dtype_kind_ok(key: str, dtype: np.dtype) -> bool:
+    if key == "images":
+        return dtype == np.uint8
+    if key == "scene_id":
+        return np.issubdtype(dtype, np.integer)
+    if key == "timestamp":
+        return np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)
+    return np.issubdtype(dtype, np.floating)
+
+
+def validate_frame(frame: dict[str, Any], config: ml_collections.ConfigDict) -> dict[str, Any]:
+    """Check a batched frame against the contract; returns only the keys the model reads.
+
+    Raises KeyError for a missing key and ValueError naming the key, the expected shape
+    (images [B, N, H, W, 3] uint8 with (N, H, W) from the config, etc.) and what came in.
+    """
+    if not isinstance(frame, dict):
+        raise ValueError(f"frame must be a dict of arrays, got {type(frame).__name__}")
+    missing = [k for k in FRAME_KEYS if k not in frame]
+    if missing:
+        raise KeyError(f"frame is missing keys {missing}; a frame needs {list(FRAME_KEYS)}")
+    images_shape = np.shape(frame["images"])
+    if len(images_shape) != 5:
+        raise ValueError(
+            f"frame['images'] must be batched [B, N, H, W, 3] uint8, got shape {images_shape}"
+        )
+    batch = images_shape[0]
+    expected = _expected_shapes(config, batch)
+    for key in FRAME_KEYS:
+        shape = tuple(np.shape(frame[key]))
+        if shape != expected[key]:
+            raise ValueError(
+                f"frame[{key!r}] must have shape {list(expected[key])} (B={batch}), got "
+                f"{list(shape)}"
+            )
+        dtype = np.dtype(jnp.result_type(frame[key]))
+        if not _dtype_kind_ok(key, dtype):
+            want = {"images": "uint8", "scene_id": "an integer dtype"}.get(key, "a float dtype")
+            raise ValueError(f"frame[{key!r}] must be {want}, got {dtype}")
+    return {k: frame[k] for k in FRAME_KEYS}
+
+
+def validate_state(state: BEVState, config: ml_collections.ConfigDict, batch: int) -> None:
+    if not isinstance(state, BEVState):
+        raise ValueError(f"state must be a BEVState (see init_state), got {type(state).__name__}")
+    m = config.model
+    expected = {
+        "bev": (batch, m.bev_hw[0] * m.bev_hw[1], m.embed_dims),
+        "bev2global": (batch, 4, 4),
+        "scene_id": (batch,),
+        "timestamp": (batch,),
+        "valid": (batch,),
+    }
+    for name, shape in expected.items():
+        got = tuple(np.shape(getattr(state, name)))
+        if got != shape:
+            raise ValueError(
+                f"state.{name} must have shape {list(shape)} for a batch of {batch}, got "
+                f"{list(got)} (make it with init_state(config, batch_size))"
+            )
+
+
+def make_predict_fn(
+    config: ml_collections.ConfigDict,
+) -> Callable[[dict[str, Any], BEVState, dict[str, Any]], tuple[Detections, BEVState]]:
+    """A streaming `predict(variables, state, frame) -> (detections, state')`.
+
+    detections: boxes [B, K, 9] (x, y, z, w, l, h, yaw, vx, vy in the BEV frame), scores
+    [B, K], labels [B, K] int32, valid [B, K] bool, K = config.model.max_detections.
+    """
+    m = config.model
+
+    def predict_jit(variables, state, frame):
+        outputs, new_state = model_lib.frame_step(
+            variables, state, frame, config=config, train=False
+        )
+        detections = decode_detections(
+            outputs["cls_logits"][-1],
+            outputs["box_code"][-1],
+            int(m.max_detections),
+            tuple(m.post_center_range),
+        )
+        return detections, new_state
+
+    jitted = jax.jit(predict_jit)
+
+    def predict(
+        variables: dict[str, Any], state: BEVState, frame: dict[str, Any]
+    ) -> tuple[Detections, BEVState]:
+        frame = validate_frame(frame, config)
+        validate_state(state, config, np.shape(frame["images"])[0])
+        return jitted(variables, state, frame)
+
+    return predict

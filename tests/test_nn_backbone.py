@@ -1,0 +1,139 @@
+"""Backbone and FPN numerics that reference checkpoints depend on (SPEC 8): PyTorch's
+symmetric conv padding, caffe/pytorch stride placement, frozen BatchNorm, nearest
+upsampling and the FPN's top-down / extra-level wiring, against numpy references."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bevjax.nn import backbone, neck
+
+
+def conv_np(x, kernel, bias, stride, pad):
+    """x [H, W, Cin], kernel [kh, kw, Cin, Cout]: PyTorch Conv2d with symmetric padding."""
+    kh, kw = kernel.shape[:2]
+    x = np.pad(x, ((pad, pad), (pad, pad), (0, 0)))
+    out_h = (x.shape[0] - kh) // stride + 1
+    out_w = (x.shape[1] - kw) // stride + 1
+    out = np.zeros((out_h, out_w, kernel.shape[3]))
+    for i in range(out_h):
+        for j in range(out_w):
+            patch = x[i * stride : i * stride + kh, j * stride : j * stride + kw]
+            out[i, j] = np.einsum("hwc,hwco->o", patch, kernel)
+    return out + (0 if bias is None else bias)
+
+
+def test_strided_convs_pad_symmetrically_like_pytorch():
+    r = np.random.default_rng(0)
+    for kernel_size, size in ((3, 9), (7, 11), (3, 8)):
+        conv = backbone._conv(4, kernel_size, 2, "conv", jnp.float32)
+        x = r.normal(size=(1, size, size, 3)).astype(np.float32)
+        variables = conv.init(jax.random.key(0), x)
+        out = np.asarray(conv.apply(variables, x))[0]
+        kernel = np.asarray(variables["params"]["kernel"], np.float64)
+        expected = conv_np(x[0].astype(np.float64), kernel, None, 2, kernel_size // 2)
+        np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_stride_placement_caffe_vs_pytorch():
+    x = jnp.zeros((1, 8, 8, 16))
+    for style, strided in (("pytorch", "conv2"), ("caffe", "conv1")):
+        block = backbone.Bottleneck(4, stride=2, downsample=True, style=style)
+        variables = block.init(jax.random.key(0), x)
+        _, state = block.apply(variables, x, capture_intermediates=True, mutable=["intermediates"])
+        inter = state["intermediates"]
+        sizes = {name: inter[name]["__call__"][0].shape[1] for name in ("conv1", "conv2", "conv3")}
+        expected = {"conv1": 8 if style == "pytorch" else 4, "conv2": 4, "conv3": 4}
+        assert sizes == expected, (style, sizes)
+        assert inter[strided]["__call__"][0].shape[1] == 4
+
+
+def test_frozen_batchnorm_uses_running_statistics():
+    r = np.random.default_rng(1)
+    x = r.normal(size=(2, 3, 3, 4)).astype(np.float32)
+    bn = backbone._frozen_bn("bn", jnp.float32)
+    variables = bn.init(jax.random.key(0), x)
+    mean, var = r.normal(size=4), r.uniform(0.5, 2.0, size=4)
+    scale, bias = r.normal(size=4), r.normal(size=4)
+    variables = {
+        "params": {"scale": jnp.asarray(scale, "f4"), "bias": jnp.asarray(bias, "f4")},
+        "batch_stats": {"mean": jnp.asarray(mean, "f4"), "var": jnp.asarray(var, "f4")},
+    }
+    out, updates = bn.apply(variables, x, mutable=["batch_stats"])
+    expected = (x - mean) / np.sqrt(var + 1e-5) * scale + bias
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(updates["batch_stats"]["mean"], mean, rtol=1e-6)  # never updated
+
+
+def test_resnet_stages_and_stem():
+    images = jnp.zeros((1, 64, 96, 3))
+    for depth, style, indices, channels in (
+        (50, "pytorch", (3,), (2048,)),
+        (101, "caffe", (1, 2, 3), (512, 1024, 2048)),
+        (18, "pytorch", (0, 3), (64, 512)),
+    ):
+        model = backbone.ResNet(depth=depth, style=style, out_indices=indices)
+        outputs = jax.eval_shape(lambda m=model: m.init_with_output(jax.random.key(0), images))[0]
+        strides = [4 * 2**i for i in indices]
+        assert [o.shape for o in outputs] == [
+            (1, 64 // s, 96 // s, c) for s, c in zip(strides, channels, strict=True)
+        ]
+
+
+def test_nearest_resize_is_pytorch_nearest():
+    x = jnp.arange(3.0).reshape(1, 3, 1, 1)
+    out = neck.nearest_resize(x, (7, 2))
+    # floor(i * 3 / 7) for i = 0..6
+    np.testing.assert_array_equal(out[0, :, 0, 0], [0, 0, 0, 1, 1, 2, 2])
+    assert out.shape == (1, 7, 2, 1)
+    np.testing.assert_array_equal(neck.nearest_resize(x, (6, 1))[0, :, 0, 0], [0, 0, 1, 1, 2, 2])
+
+
+def test_fpn_matches_numpy_reference():
+    r = np.random.default_rng(2)
+    channels, out_channels = (3, 5, 6), 4
+    sizes = ((9, 10), (5, 5), (3, 3))  # odd sizes: the upsampling target is the finer shape
+    features = [
+        r.normal(size=(1, h, w, c)).astype(np.float32)
+        for (h, w), c in zip(sizes, channels, strict=True)
+    ]
+    fpn = neck.FPN(out_channels, num_outs=5)
+    variables = fpn.init(jax.random.key(0), features)
+    params = jax.tree.map(
+        lambda x: jnp.asarray(r.normal(size=x.shape), x.dtype), variables["params"]
+    )
+    outs = fpn.apply({"params": params}, features)
+
+    p = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
+    laterals = [
+        conv_np(
+            f[0].astype(np.float64),
+            p[f"lateral_convs_{i}"]["kernel"],
+            p[f"lateral_convs_{i}"]["bias"],
+            1,
+            0,
+        )
+        for i, f in enumerate(features)
+    ]
+    for i in (2, 1):
+        h, w = laterals[i - 1].shape[:2]
+        src_h, src_w = laterals[i].shape[:2]
+        rows = np.floor(np.arange(h) * src_h / h).astype(int)
+        cols = np.floor(np.arange(w) * src_w / w).astype(int)
+        laterals[i - 1] = laterals[i - 1] + laterals[i][rows][:, cols]
+    expected = [
+        conv_np(lat, p[f"fpn_convs_{i}"]["kernel"], p[f"fpn_convs_{i}"]["bias"], 1, 1)
+        for i, lat in enumerate(laterals)
+    ]
+    # P6 reads the P5 output without ReLU; P7 reads ReLU(P6).
+    expected.append(
+        conv_np(expected[2], p["fpn_convs_3"]["kernel"], p["fpn_convs_3"]["bias"], 2, 1)
+    )
+    expected.append(
+        conv_np(
+            np.maximum(expected[3], 0), p["fpn_convs_4"]["kernel"], p["fpn_convs_4"]["bias"], 2, 1
+        )
+    )
+    assert len(outs) == 5
+    for got, want in zip(outs, expected, strict=True):
+        np.testing.assert_allclose(np.asarray(got)[0], want, rtol=1e-4, atol=1e-4)
