@@ -1,0 +1,511 @@
+"""Training machinery: state, optimiser, the sharded train step, checkpoints.
+
+The host loop lives in `experiments/train.py`; this module gives it the pieces, in the
+order a big_vision trainer reads: mesh -> input -> model/state -> optimiser -> update ->
+shard -> checkpoint. One `train_step(state, batch)` function serves every parallel mode:
+
+- one device, or `jax.jit` over a `jax.make_mesh((n,), ('data',))` mesh with the state
+  replicated and the batch sharded along B (`NamedSharding`); the matcher runs per
+  device through `jax.shard_map` (see `bevjax.losses`);
+- `jax.pmap` over the same devices (`config.parallel.mode='pmap'`): the same function
+  with `axis_name='data'`, losses and gradients summed by `lax.psum`.
+
+All modes give the same loss and update for the same global batch (tests/test_train.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import os
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from jax import lax
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+from bevjax import losses
+
+PyTree = Any
+# forward(variables, clip, rng, *, train) -> outputs with 'cls_logits' [L,B,Q,C] and
+# 'box_code' [L,B,Q,10] of the clip's last frame.
+ForwardFn = Callable[..., Mapping[str, jax.Array]]
+DATA_AXIS = "data"
+# Param labels of `bevjax.model.param_labels`.
+PARAM_GROUPS = ("frozen", "backbone", "head")
+
+
+class NonFiniteError(RuntimeError):
+    """Training stopped after too many non-finite updates in a row."""
+
+
+# ---------------------------------------------------------------------------- mesh
+def maybe_initialize_distributed(config: ml_collections.ConfigDict) -> None:
+    """`jax.distributed.initialize()` when `config.parallel.distributed` is set or the
+    environment says BEVJAX_DISTRIBUTED=1 (cluster settings come from the environment,
+    e.g. SLURM or the JAX_COORDINATOR_ADDRESS / process id variables)."""
+    wanted = bool(config.parallel.get("distributed", False))
+    wanted |= os.environ.get("BEVJAX_DISTRIBUTED", "0") not in ("", "0", "false", "False")
+    if wanted and not jax.distributed.is_initialized():
+        jax.distributed.initialize()
+
+
+def make_mesh(config: ml_collections.ConfigDict) -> Mesh:
+    """A 1-D mesh with axis 'data' over `config.parallel.num_devices` devices (0: all)."""
+    num = int(config.parallel.get("num_devices", 0)) or jax.device_count()
+    if num > jax.device_count():
+        raise ValueError(
+            f"config.parallel.num_devices={num} but only {jax.device_count()} devices exist"
+        )
+    # Auto axes (the pjit model): shardings are placed on inputs and outputs and XLA
+    # propagates them, so model code needs no sharding annotations.
+    return jax.make_mesh(
+        (num,), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=jax.devices()[:num]
+    )
+
+
+def replicated_sharding(mesh: Mesh) -> NamedSharding:
+    """Every device holds the whole value (parameters, optimiser state)."""
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def check_batch_size(config: ml_collections.ConfigDict, mesh: Mesh) -> None:
+    """The global batch must split evenly over devices and processes."""
+    batch, devices = config.train.batch_size, mesh.size
+    if batch % devices:
+        raise ValueError(
+            f"config.train.batch_size={batch} must be a multiple of the {devices} devices"
+        )
+
+
+# ----------------------------------------------------------------------------- input
+def device_batch(batch: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Only the numeric arrays of a host batch, float64 narrowed to float32.
+
+    Strings (sample tokens) and other host-only values stay on the host.
+    """
+    out = {}
+    for name, value in batch.items():
+        array = np.asarray(value)
+        if array.dtype.kind not in "biuf":
+            continue
+        if array.dtype == np.float64:
+            array = array.astype(np.float32)
+        out[name] = array
+    return out
+
+
+def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh, mode: str) -> dict[str, Any]:
+    """Put this process's part of the global batch on the devices.
+
+    jit: a global `jax.Array` sharded along B (`make_array_from_process_local_data`, so
+    every host passes only its own clips). pmap: [local_devices, B_local / d, ...].
+    """
+    batch = device_batch(batch)
+    if mode == "jit":
+        sharding = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+        return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+    if mode == "pmap":
+        num_local = len(_local_mesh_devices(mesh))
+
+        def split(x: np.ndarray) -> np.ndarray:
+            if x.shape[0] % num_local:
+                raise ValueError(
+                    f"batch: {x.shape[0]} clips do not split over {num_local} local devices"
+                )
+            return x.reshape((num_local, x.shape[0] // num_local) + x.shape[1:])
+
+        return {k: split(v) for k, v in batch.items()}
+    raise ValueError(f"config.parallel.mode: expected 'jit' or 'pmap', got {mode!r}")
+
+
+def _local_mesh_devices(mesh: Mesh) -> list[jax.Device]:
+    return [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+
+
+# ------------------------------------------------------------------------------ state
+@flax.struct.dataclass
+class TrainState:
+    """Everything a resumed run needs besides the data iterator state.
+
+    step: [] int32, train steps taken (batches consumed, including skipped updates).
+    params: the model parameters (float32), frozen ones included.
+    model_state: other model variables ({'batch_stats': ...}), never updated.
+    opt_state: the optax state.
+    rng: [2] uint32 raw PRNG key; step s uses fold_in(rng, s).
+    nonfinite_total: [] int32 updates skipped for non-finite loss / gradients.
+    nonfinite_in_a_row: [] int32 the current streak of skipped updates.
+    """
+
+    step: jax.Array
+    params: PyTree
+    model_state: PyTree
+    opt_state: PyTree
+    rng: jax.Array
+    nonfinite_total: jax.Array
+    nonfinite_in_a_row: jax.Array
+
+    @property
+    def variables(self) -> dict[str, PyTree]:
+        return {"params": self.params, **self.model_state}
+
+
+def create_train_state(
+    variables: Mapping[str, PyTree], tx: optax.GradientTransformation, rng: jax.Array
+) -> TrainState:
+    """A fresh state from model `variables` ({'params': ..., 'batch_stats': ...})."""
+    params = variables["params"]
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        model_state={k: v for k, v in variables.items() if k != "params"},
+        opt_state=tx.init(params),
+        rng=jnp.asarray(rng, jnp.uint32),
+        nonfinite_total=jnp.zeros((), jnp.int32),
+        nonfinite_in_a_row=jnp.zeros((), jnp.int32),
+    )
+
+
+# -------------------------------------------------------------------------- optimiser
+def learning_rate_schedule(config: ml_collections.ConfigDict, multiplier: float = 1.0):
+    """Linear warm-up from lr * warmup_start_factor, then cosine to lr * min_lr_factor.
+
+    As mmcv's `CosineAnnealing` with a linear warm-up: the warm-up factor multiplies the
+    cosine rate, rising linearly from `warmup_start_factor` to 1 over `warmup_steps`.
+    """
+    t = config.train
+    base = t.learning_rate * multiplier
+    total = max(int(t.steps), 1)
+    warmup = int(t.warmup_steps)
+
+    def schedule(count: jax.Array) -> jax.Array:
+        count = jnp.asarray(count, jnp.float32)
+        progress = jnp.clip(count / total, 0.0, 1.0)
+        minimum = base * t.min_lr_factor
+        cosine = minimum + (base - minimum) * 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
+        if warmup <= 0:
+            return cosine
+        ramp = 1.0 - (1.0 - count / warmup) * (1.0 - t.warmup_start_factor)
+        return cosine * jnp.where(count < warmup, ramp, 1.0)
+
+    return schedule
+
+
+def make_optimizer(
+    config: ml_collections.ConfigDict, param_labels: PyTree
+) -> optax.GradientTransformation:
+    """AdamW with per-group rates; frozen parameters get neither update nor decay.
+
+    param_labels: pytree like params of 'frozen' | 'backbone' | 'head'. Frozen gradients
+    are zeroed *before* the global-norm clip, as the reference has no gradient for them.
+    """
+    labels = jax.tree.leaves(param_labels)
+    unknown = set(labels) - set(PARAM_GROUPS)
+    if unknown:
+        raise ValueError(f"param_labels: unknown groups {sorted(unknown)}; expected {PARAM_GROUPS}")
+    t = config.train
+
+    def adamw(multiplier: float) -> optax.GradientTransformation:
+        return optax.adamw(learning_rate_schedule(config, multiplier), weight_decay=t.weight_decay)
+
+    frozen = jax.tree.map(lambda label: label == "frozen", param_labels)
+    return optax.chain(
+        optax.masked(optax.set_to_zero(), frozen),
+        optax.clip_by_global_norm(t.grad_clip_norm),
+        optax.multi_transform(
+            {
+                "frozen": optax.set_to_zero(),
+                "backbone": adamw(t.backbone_lr_multiplier),
+                "head": adamw(1.0),
+            },
+            param_labels,
+        ),
+    )
+
+
+# ------------------------------------------------------------------------------ model
+def model_forward(config: ml_collections.ConfigDict) -> ForwardFn:
+    """The BEVFormer clip forward of `bevjax.model`: each clip starts from a reset state,
+    history frames run forward-only inside `encode_clip`, the last frame is trained."""
+    from bevjax import model  # model -> losses -> train: imported here, used at trace time
+
+    def forward(variables, clip, rng, *, train=True):
+        batch = clip["images"].shape[0]
+        state = model.init_state(config, batch)
+        outputs, _ = model.encode_clip(variables, clip, state, config=config, train=train, rng=rng)
+        return outputs
+
+    return forward
+
+
+def default_param_labels(params: PyTree) -> PyTree:
+    from bevjax import model
+
+    return model.param_labels(params)
+
+
+# ----------------------------------------------------------------------------- update
+def _all_finite(tree: PyTree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+def train_step(
+    state: TrainState,
+    batch: Mapping[str, jax.Array],
+    *,
+    config: ml_collections.ConfigDict,
+    tx: optax.GradientTransformation,
+    forward: ForwardFn,
+    axis_name: str | None = None,
+    mesh: Mesh | None = None,
+    with_grads: bool = False,
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One optimiser step on a clip batch.
+
+    batch: clip arrays [B, T, ...] (B global under jit, per device under pmap) with
+    `gt_boxes [B, T, M, 9]` and `gt_labels [B, T, M]`; only the last frame's GT is used.
+    A non-finite loss or gradient skips the update (parameters and optimiser state kept)
+    and is counted; `step` always advances. `with_grads` adds the (global) gradients to
+    the metrics under 'grads' (for tests).
+    """
+    rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+    if axis_name is not None:  # independent dropout per device
+        rng = jax.random.fold_in(rng, lax.axis_index(axis_name))
+
+    def loss_fn(params):
+        outputs = forward({"params": params, **state.model_state}, batch, rng, train=True)
+        loss, aux = losses.detection_loss(
+            outputs["cls_logits"],
+            outputs["box_code"],
+            batch["gt_boxes"][:, -1],
+            batch["gt_labels"][:, -1],
+            config,
+            axis_name=axis_name,
+            mesh=mesh,
+        )
+        return loss, aux
+
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    if axis_name is not None:  # each device returned its share of the global loss
+        loss, grads = lax.psum((loss, grads), axis_name)
+        aux = dict(aux, loss_cls=lax.psum(aux["loss_cls"], axis_name))
+        aux = dict(aux, loss_box=lax.psum(aux["loss_box"], axis_name))
+
+    finite = jnp.isfinite(loss) & _all_finite(grads)
+    updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+
+    def keep_if_finite(new, old):
+        return jnp.where(finite, new, old)
+
+    skipped = (~finite).astype(jnp.int32)
+    applied_updates = state.step - state.nonfinite_total  # the schedule's count
+    new_state = state.replace(
+        step=state.step + 1,
+        params=jax.tree.map(keep_if_finite, new_params, state.params),
+        opt_state=jax.tree.map(keep_if_finite, new_opt_state, state.opt_state),
+        nonfinite_total=state.nonfinite_total + skipped,
+        nonfinite_in_a_row=jnp.where(finite, 0, state.nonfinite_in_a_row + 1),
+    )
+    metrics = {
+        "loss": loss,
+        "loss_cls": aux["loss_cls"][-1],
+        "loss_box": aux["loss_box"][-1],
+        "num_gt": aux["num_gt"],
+        "grad_norm": optax.tree.norm(grads),
+        "lr": learning_rate_schedule(config)(applied_updates),
+        "finite": finite,
+        "nonfinite_in_a_row": new_state.nonfinite_in_a_row,
+    }
+    if with_grads:
+        metrics["grads"] = grads
+    return new_state, metrics
+
+
+# ------------------------------------------------------------------------------ shard
+def make_train_step(
+    config: ml_collections.ConfigDict,
+    tx: optax.GradientTransformation,
+    mesh: Mesh | None = None,
+    *,
+    forward: ForwardFn | None = None,
+    with_grads: bool = False,
+) -> Callable[[TrainState, Mapping[str, Any]], tuple[TrainState, dict[str, jax.Array]]]:
+    """The compiled train step for `config.parallel.mode`, donating the state.
+
+    jit: `step(state, batch)` with the state replicated and the batch sharded over the
+    mesh's 'data' axis (from `shard_batch`). pmap: the same function under `jax.pmap`
+    over the mesh's local devices; the state must be replicated (`replicate`), the
+    batch split by `shard_batch`. Metrics come back replicated (pmap: [devices, ...]).
+    """
+    mesh = mesh if mesh is not None else make_mesh(config)
+    forward = forward if forward is not None else model_forward(config)
+    step = functools.partial(
+        train_step, config=config, tx=tx, forward=forward, with_grads=with_grads
+    )
+    mode = config.parallel.mode
+    if mode == "jit":
+        replicated = replicated_sharding(mesh)
+        batch_sharding = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+        return jax.jit(
+            functools.partial(step, mesh=mesh),
+            in_shardings=(replicated, batch_sharding),
+            out_shardings=(replicated, replicated),
+            donate_argnums=0,
+        )
+    if mode == "pmap":
+        return jax.pmap(
+            functools.partial(step, axis_name=DATA_AXIS),
+            axis_name=DATA_AXIS,
+            devices=_local_mesh_devices(mesh),
+            donate_argnums=0,
+        )
+    raise ValueError(f"config.parallel.mode: expected 'jit' or 'pmap', got {mode!r}")
+
+
+def place_state(state: TrainState, mesh: Mesh, mode: str) -> TrainState:
+    """A host or single-device state laid out for `mode`: replicated over the mesh (jit)
+    or stacked once per local device (pmap)."""
+    if mode == "jit":
+        return jax.device_put(state, replicated_sharding(mesh))
+    num_local = len(_local_mesh_devices(mesh))
+    return jax.tree.map(
+        lambda x: np.broadcast_to(np.asarray(x)[None], (num_local,) + x.shape), state
+    )
+
+
+def unreplicate(tree: PyTree, mode: str) -> PyTree:
+    """The inverse of `place_state` for reading / saving: one copy of every leaf."""
+    if mode == "pmap":
+        return jax.tree.map(lambda x: x[0], tree)
+    return tree
+
+
+# ------------------------------------------------------------------------- checkpoint
+def _data_state_to_json(data_state: Any) -> dict[str, Any]:
+    """A grain iterator state (dict, bytes or str) as a JSON-serialisable dict."""
+    if data_state is None:
+        return {"kind": "none"}
+    if isinstance(data_state, bytes):
+        return {"kind": "bytes", "value": data_state.decode("utf-8")}
+    if isinstance(data_state, str):
+        return {"kind": "str", "value": data_state}
+    return {"kind": "json", "value": json.loads(json.dumps(data_state))}
+
+
+def _data_state_from_json(stored: Mapping[str, Any]) -> Any:
+    kind = stored.get("kind")
+    if kind == "none":
+        return None
+    if kind == "bytes":
+        return stored["value"].encode("utf-8")
+    if kind in ("str", "json"):
+        return stored["value"]
+    raise ValueError(f"checkpoint data state: unknown kind {kind!r}")
+
+
+@dataclasses.dataclass
+class Checkpointer:
+    """orbax `CheckpointManager`: asynchronous, atomic (written to a temporary directory
+    and renamed when complete, so an interrupted save is never listed), keeping the last
+    `keep` steps. Each checkpoint holds the `TrainState` and the data iterator state."""
+
+    directory: str
+    keep: int = 3
+    async_save: bool = True
+
+    def __post_init__(self):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.directory = os.path.abspath(self.directory)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=self.keep,
+            create=True,
+            enable_async_checkpointing=self.async_save,
+            # Leftovers of a save killed half-way are removed, never read.
+            cleanup_tmp_directories=True,
+        )
+        self.manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self.manager.all_steps())
+
+    def save(self, step: int, state: TrainState, data_state: Any = None) -> bool:
+        """Start saving `state` (one copy, not the pmap stack) at `step`."""
+        ocp = self._ocp
+        return self.manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state),
+                data=ocp.args.JsonSave(_data_state_to_json(data_state)),
+            ),
+            force=True,
+        )
+
+    def restore(
+        self, abstract_state: TrainState, step: int | None = None
+    ) -> tuple[TrainState, Any]:
+        """(state, data_state) of `step` (default: the latest complete one).
+
+        abstract_state: `jax.eval_shape` of the state, leaves `jax.ShapeDtypeStruct` with
+        the shardings to restore into (see `abstract_train_state`).
+        """
+        ocp = self._ocp
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
+        restored = self.manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract_state),
+                data=ocp.args.JsonRestore(),
+            ),
+        )
+        return restored["state"], _data_state_from_json(restored["data"])
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def abstract_train_state(
+    make_state: Callable[[], TrainState], sharding: jax.sharding.Sharding
+) -> TrainState:
+    """`jax.eval_shape` of `make_state` with every leaf given `sharding` (no allocation)."""
+    shapes = jax.eval_shape(make_state)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+
+
+def check_nonfinite(
+    metrics: Mapping[str, Any], config: ml_collections.ConfigDict, step: int
+) -> None:
+    """Raise `NonFiniteError` once `config.train.max_nonfinite_in_a_row` updates in a row
+    were skipped. `metrics` from the train step (host values)."""
+    in_a_row = int(np.asarray(metrics["nonfinite_in_a_row"]).reshape(-1)[0])
+    limit = int(config.train.max_nonfinite_in_a_row)
+    if in_a_row:
+        logging.warning(
+            "step %d: non-finite loss or gradients, update skipped (%d in a row)", step, in_a_row
+        )
+    if in_a_row >= limit:
+        raise NonFiniteError(
+            f"training stopped at step {step}: {in_a_row} non-finite updates in a row "
+            f"(config.train.max_nonfinite_in_a_row={limit}); parameters were not updated by "
+            "them and the last good checkpoint is intact"
+        )

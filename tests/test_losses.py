@@ -1,0 +1,252 @@
+"""Detection losses: the in-graph matcher against scipy, loss minimality, gradients, and
+equality of the global normalisation under one device, jit sharding and pmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+from jax.sharding import NamedSharding, PartitionSpec
+
+from bevjax import geometry, losses
+from bevjax.config import get_config
+
+NUM_LAYERS, NUM_QUERIES, NUM_CLASSES, MAX_GT = 2, 16, 10, 6
+
+
+@pytest.fixture(scope="module")
+def config():
+    return get_config("nano")
+
+
+@pytest.fixture(scope="module")
+def jitted_assign():
+    return jax.jit(jax.vmap(losses.assign))
+
+
+def _random_gt(rng, batch, max_gt, num_valid):
+    """gt_boxes [B, M, 9], gt_labels [B, M] with num_valid[b] real boxes, then padding."""
+    boxes = np.zeros((batch, max_gt, 9), np.float32)
+    labels = np.full((batch, max_gt), -1, np.int32)
+    for b in range(batch):
+        n = num_valid[b]
+        boxes[b, :n, 0:2] = rng.uniform(-40, 40, (n, 2))
+        boxes[b, :n, 2] = rng.uniform(-2, 1, n)
+        boxes[b, :n, 3:6] = rng.uniform(0.5, 5, (n, 3))
+        boxes[b, :n, 6] = rng.uniform(-np.pi, np.pi, n)
+        boxes[b, :n, 7:9] = rng.uniform(-10, 10, (n, 2))
+        labels[b, :n] = rng.integers(0, NUM_CLASSES, n)
+    return boxes, labels
+
+
+def _perfect_prediction(gt_boxes, gt_labels, query_of_gt):
+    """Outputs where query query_of_gt[b, m] predicts GT m exactly, all else background."""
+    batch = gt_boxes.shape[0]
+    code = np.asarray(losses.gt_box_targets(jnp.asarray(gt_boxes))[0])
+    logits = np.full((NUM_LAYERS, batch, NUM_QUERIES, NUM_CLASSES), -12.0, np.float32)
+    box = np.zeros((NUM_LAYERS, batch, NUM_QUERIES, 10), np.float32)
+    box[..., 3] = 1.0  # unmatched queries: some arbitrary box
+    for b in range(batch):
+        for m in np.flatnonzero(gt_labels[b] >= 0):
+            q = query_of_gt[b, m]
+            logits[:, b, q, gt_labels[b, m]] = 12.0
+            box[:, b, q] = code[b, m]
+    return logits, box
+
+
+# ----------------------------------------------------------------------------- matcher
+@pytest.mark.parametrize("num_valid", [6, 4, 1, 0])
+def test_assign_matches_scipy_optimum_with_padding(jitted_assign, num_valid):
+    """Same optimal total cost as scipy's linear_sum_assignment on the real GT columns."""
+    rng = np.random.default_rng(num_valid)
+    batch = 5
+    cost = rng.normal(size=(batch, NUM_QUERIES, MAX_GT)).astype(np.float32)
+    gt_valid = np.zeros((batch, MAX_GT), bool)
+    gt_valid[:, :num_valid] = True
+    # Padding anywhere, not only at the end.
+    gt_valid = np.stack([rng.permutation(row) for row in gt_valid])
+    matched = np.asarray(jitted_assign(jnp.asarray(cost), jnp.asarray(gt_valid)))
+    for b in range(batch):
+        real = np.flatnonzero(gt_valid[b])
+        rows, cols = scipy.optimize.linear_sum_assignment(cost[b][:, real])
+        expected_total = cost[b][rows, real[cols]].sum()
+        queries = np.flatnonzero(matched[b] >= 0)
+        # Every real GT matched exactly once, no padded GT matched.
+        assert sorted(matched[b][queries].tolist()) == real.tolist()
+        total = cost[b][queries, matched[b][queries]].sum()
+        np.testing.assert_allclose(total, expected_total, rtol=1e-5, atol=1e-5)
+
+
+def test_assign_guards_nonfinite_cost(config):
+    """NaN logits or boxes give a finite cost, and every real GT still gets a query."""
+    rng = np.random.default_rng(1)
+    gt_boxes, gt_labels = _random_gt(rng, 1, MAX_GT, [4])
+    logits = rng.normal(size=(NUM_QUERIES, NUM_CLASSES)).astype(np.float32)
+    box = rng.normal(size=(NUM_QUERIES, 10)).astype(np.float32)
+    logits[3] = np.nan
+    box[5, 2] = np.inf
+    code, _ = losses.gt_box_targets(jnp.asarray(gt_boxes[0]))
+    cost = losses.matching_cost(
+        jnp.asarray(logits), jnp.asarray(box), code, jnp.asarray(gt_labels[0]), config.train.loss
+    )
+    assert np.all(np.isfinite(np.asarray(cost)))
+    matched = np.asarray(losses.assign(cost, jnp.asarray(gt_labels[0] >= 0)))
+    assert sorted(matched[matched >= 0].tolist()) == [0, 1, 2, 3]
+
+
+# -------------------------------------------------------------------------- elementwise
+def test_focal_loss_hand_computed():
+    """FL = -alpha_t (1 - p_t)^gamma log p_t on a few values, computed by hand."""
+    logits = np.array([-2.0, 0.0, 1.5, 3.0], np.float32)
+    targets = np.array([0.0, 1.0, 1.0, 0.0], np.float32)
+    p = 1 / (1 + np.exp(-logits.astype(np.float64)))
+    p_t = np.where(targets == 1, p, 1 - p)
+    alpha_t = np.where(targets == 1, 0.25, 0.75)
+    expected = -alpha_t * (1 - p_t) ** 2 * np.log(p_t)
+    got = losses.sigmoid_focal_loss(jnp.asarray(logits), jnp.asarray(targets))
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5)
+
+
+def test_focal_cost_is_focal_loss_difference():
+    """Cost[q, m] = FL(q, class_m | positive) - FL(q, class_m | negative)."""
+    rng = np.random.default_rng(2)
+    logits = rng.normal(size=(5, NUM_CLASSES)).astype(np.float32) * 3
+    labels = np.array([0, 9, 3, -1])
+    cost = np.asarray(losses.focal_cost(jnp.asarray(logits), jnp.asarray(labels)))
+    clipped = np.clip(labels, 0, NUM_CLASSES - 1)
+    positive = np.asarray(losses.sigmoid_focal_loss(jnp.asarray(logits), jnp.ones_like(logits)))
+    negative = np.asarray(losses.sigmoid_focal_loss(jnp.asarray(logits), jnp.zeros_like(logits)))
+    np.testing.assert_allclose(cost, (positive - negative)[:, clipped], rtol=1e-5, atol=1e-6)
+
+
+def test_nan_velocity_target_is_zero():
+    boxes = np.array([[1.0, 2.0, 0.0, 2.0, 4.0, 1.5, 0.3, np.nan, np.nan]], np.float32)
+    code, finite = losses.gt_box_targets(jnp.asarray(boxes))
+    assert bool(finite[0])
+    np.testing.assert_array_equal(np.asarray(code)[0, 8:], [0.0, 0.0])
+    np.testing.assert_allclose(
+        np.asarray(code)[0],
+        np.asarray(geometry.encode_boxes(jnp.asarray(np.nan_to_num(boxes))))[0],
+        rtol=1e-6,
+    )
+
+
+# --------------------------------------------------------------------------------- loss
+@pytest.fixture(scope="module")
+def loss_fn(config):
+    return jax.jit(lambda c, b, g, l: losses.detection_loss(c, b, g, l, config))
+
+
+def test_perfect_prediction_is_minimal(loss_fn):
+    """A planted perfect prediction: matched as planted, lower loss than any perturbation."""
+    rng = np.random.default_rng(3)
+    batch = 3
+    gt_boxes, gt_labels = _random_gt(rng, batch, MAX_GT, [6, 3, 0])
+    gt_boxes[0, 1, 7:9] = np.nan  # unknown velocity
+    query_of_gt = np.stack([rng.permutation(NUM_QUERIES)[:MAX_GT] for _ in range(batch)])
+    logits, box = _perfect_prediction(gt_boxes, gt_labels, query_of_gt)
+    perfect, aux = loss_fn(logits, box, gt_boxes, gt_labels)
+    assert float(aux["num_gt"]) == 9
+    matched = np.asarray(aux["matched_gt"])
+    for b in range(batch):
+        for m in np.flatnonzero(gt_labels[b] >= 0):
+            assert matched[b, query_of_gt[b, m]] == m
+        assert (matched[b] >= 0).sum() == (gt_labels[b] >= 0).sum()
+    assert np.isfinite(float(perfect)) and float(perfect) < 1e-3
+    for scale in (0.01, 0.1, 1.0):
+        noisy_box = box + scale * rng.normal(size=box.shape).astype(np.float32)
+        noisy_logits = logits + 10 * scale * rng.normal(size=logits.shape).astype(np.float32)
+        assert float(loss_fn(logits, noisy_box, gt_boxes, gt_labels)[0]) > float(perfect)
+        assert float(loss_fn(noisy_logits, box, gt_boxes, gt_labels)[0]) > float(perfect)
+
+
+def test_gradients_flow(config):
+    """Finite, non-zero gradients into logits of every query and box codes of matched ones
+    only; none through the matching."""
+    rng = np.random.default_rng(4)
+    gt_boxes, gt_labels = _random_gt(rng, 2, MAX_GT, [3, 5])
+    logits = rng.normal(size=(NUM_LAYERS, 2, NUM_QUERIES, NUM_CLASSES)).astype(np.float32)
+    box = rng.normal(size=(NUM_LAYERS, 2, NUM_QUERIES, 10)).astype(np.float32)
+
+    def loss_of(c, b):
+        return losses.detection_loss(c, b, gt_boxes, gt_labels, config)
+
+    (_, aux), (grad_cls, grad_box) = jax.jit(
+        jax.value_and_grad(loss_of, argnums=(0, 1), has_aux=True)
+    )(logits, box)
+    grad_cls, grad_box = np.asarray(grad_cls), np.asarray(grad_box)
+    assert np.all(np.isfinite(grad_cls)) and np.all(np.isfinite(grad_box))
+    assert np.all(np.abs(grad_cls).sum(-1) > 0)  # every query is a positive or a negative
+    matched_last = np.asarray(aux["matched_gt"]) >= 0
+    box_moves = np.abs(grad_box[-1]).sum(-1) > 0
+    np.testing.assert_array_equal(box_moves, matched_last)
+
+
+def test_global_normalisation_one_device_vs_jit_vs_pmap(config, num_fake_devices):
+    """Loss and gradients over a batch of 8 are the same on one device, jit-sharded over
+    8 devices (shard_map matcher) and pmap over 8 devices (psum of the GT count)."""
+    rng = np.random.default_rng(5)
+    batch = 8
+    gt_boxes, gt_labels = _random_gt(rng, batch, MAX_GT, [0, 1, 2, 6, 3, 0, 5, 4])
+    logits = rng.normal(size=(NUM_LAYERS, batch, NUM_QUERIES, NUM_CLASSES)).astype(np.float32)
+    box = rng.normal(size=(NUM_LAYERS, batch, NUM_QUERIES, 10)).astype(np.float32)
+
+    def value_and_grad(mesh=None, axis_name=None):
+        def loss_of(c, b, g, l):
+            return losses.detection_loss(c, b, g, l, config, mesh=mesh, axis_name=axis_name)[0]
+
+        return jax.value_and_grad(loss_of, argnums=(0, 1))
+
+    loss_1, (gc_1, gb_1) = jax.jit(value_and_grad())(logits, box, gt_boxes, gt_labels)
+
+    mesh = jax.make_mesh(
+        (8,), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=jax.devices()[:8]
+    )
+    layer_axis = NamedSharding(mesh, PartitionSpec(None, "data"))
+    batch_axis = NamedSharding(mesh, PartitionSpec("data"))
+    args = [
+        jax.device_put(logits, layer_axis),
+        jax.device_put(box, layer_axis),
+        jax.device_put(gt_boxes, batch_axis),
+        jax.device_put(gt_labels, batch_axis),
+    ]
+    loss_j, (gc_j, gb_j) = jax.jit(value_and_grad(mesh=mesh))(*args)
+
+    def per_device(c, b, g, l):
+        loss, grads = value_and_grad(axis_name="data")(c, b, g, l)
+        return jax.lax.psum(loss, "data"), grads
+
+    def split(x, axis):  # [.., B, ..] -> [8, .., B/8, ..]
+        return np.stack(np.split(x, 8, axis=axis))
+
+    loss_p, (gc_p, gb_p) = jax.pmap(per_device, axis_name="data", devices=jax.devices()[:8])(
+        split(logits, 1), split(box, 1), split(gt_boxes, 0), split(gt_labels, 0)
+    )
+    gc_p = np.concatenate(list(np.asarray(gc_p)), axis=1)
+    gb_p = np.concatenate(list(np.asarray(gb_p)), axis=1)
+
+    np.testing.assert_allclose(float(loss_j), float(loss_1), rtol=1e-5)
+    np.testing.assert_allclose(float(loss_p[0]), float(loss_1), rtol=1e-5)
+    for got in (gc_j, gc_p):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(gc_1), rtol=1e-5, atol=1e-7)
+    for got in (gb_j, gb_p):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(gb_1), rtol=1e-5, atol=1e-7)
+
+
+def test_bad_shapes_raise(config):
+    with pytest.raises(ValueError, match="box_code"):
+        losses.detection_loss(
+            jnp.zeros((1, 2, 4, 10)),
+            jnp.zeros((1, 2, 4, 9)),
+            jnp.zeros((2, 3, 9)),
+            jnp.zeros((2, 3), jnp.int32),
+            config,
+        )
+    with pytest.raises(ValueError, match="gt_labels"):
+        losses.detection_loss(
+            jnp.zeros((1, 2, 4, 10)),
+            jnp.zeros((1, 2, 4, 10)),
+            jnp.zeros((2, 3, 9)),
+            jnp.zeros((2, 4), jnp.int32),
+            config,
+        )

@@ -1,0 +1,118 @@
+"""The train step of the real BEVFormer (nano, shrunk) under every parallel mode.
+
+One step on a global batch of 8 clips gives the same loss and updated parameters (1e-5
+relative) on one device, jit-sharded over 8 fake CPU devices and pmap over 8.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+from bevjax import geometry, model, predict, train
+from bevjax.config import get_config
+
+BATCH, FRAMES, MAX_GT = 8, 2, 5
+
+
+def tiny_nano_config():
+    """nano with everything shrunk so that three compilations stay fast; dropout off so
+    the three modes see the same computation (their dropout masks would differ)."""
+    config = get_config("nano")
+    m = config.model
+    m.image_hw = (32, 64)
+    m.cnn_widths = (8, 8, 16, 16)
+    m.embed_dims, m.num_heads, m.ffn_dims = 16, 2, 32
+    m.bev_hw = (6, 6)
+    m.num_encoder_layers, m.num_decoder_layers = 1, 1
+    m.num_queries = 12
+    m.sca_capacity = 0
+    m.dropout = 0.0
+    config.train.batch_size = BATCH
+    config.train.warmup_steps = 2
+    config.train.steps = 10
+    return config
+
+
+def random_clips(config, rng):
+    """Clips [B, T, ...] in the frame contract: a moving ego on the nuScenes-like rig
+    (scaled to the model's image size), random images and boxes."""
+    height, width = config.model.image_hw
+    rig = geometry.nuscenes_like_rig(width / 1600)
+    bev2global = np.broadcast_to(np.eye(4), (BATCH, FRAMES, 4, 4)).copy()
+    bev2global[..., 0, 3] = np.arange(FRAMES)[None, :] * 3.0
+    boxes = np.zeros((BATCH, FRAMES, MAX_GT, 9), np.float32)
+    labels = np.full((BATCH, FRAMES, MAX_GT), -1, np.int32)
+    for b in range(BATCH):
+        n = 1 + b % MAX_GT
+        boxes[b, :, :n, 0:2] = rng.uniform(-30, 30, (n, 2))
+        boxes[b, :, :n, 2] = rng.uniform(-1, 1, n)
+        boxes[b, :, :n, 3:6] = rng.uniform(0.5, 4, (n, 3))
+        boxes[b, :, :n, 6] = rng.uniform(-3, 3, n)
+        boxes[b, :, :n, 7:9] = rng.uniform(-5, 5, (n, 2))
+        labels[b, :, :n] = rng.integers(0, 10, n)
+    return {
+        "images": rng.integers(0, 255, (BATCH, FRAMES, 6, height, width, 3), dtype=np.uint8),
+        "lidar2img": np.broadcast_to(rig["ego2img"], (BATCH, FRAMES, 6, 4, 4)).copy(),
+        "bev2global": bev2global,
+        "can_bus": np.zeros((BATCH, FRAMES, 18), np.float32),
+        "timestamp": np.broadcast_to(np.arange(FRAMES) * 0.5, (BATCH, FRAMES)).copy(),
+        "scene_id": np.broadcast_to(np.arange(BATCH)[:, None], (BATCH, FRAMES)).astype(np.int32),
+        "gt_boxes": boxes,
+        "gt_labels": labels,
+    }
+
+
+def test_one_device_jit8_pmap8_same_step_real_model(num_fake_devices):
+    """Same loss, gradients and updated parameters under the three modes.
+
+    Parameters are compared (1e-5 relative) wherever the gradient is not numerically
+    zero. Where it is analytically zero (e.g. the key bias of softmax attention, which
+    shifts every logit equally) the gradient is rounding noise whose value depends on the
+    summation order, and Adam's first step, lr * g / (|g| + eps), turns any noise into a
+    full step of arbitrary sign; there the gradients agree to the absolute noise level.
+    """
+    config = tiny_nano_config()
+    variables = jax.tree.map(np.asarray, dict(predict.init_params(config, 0)))
+    tx = train.make_optimizer(config, model.param_labels(variables["params"]))
+    host_batch = random_clips(config, np.random.default_rng(0))
+    results = {}
+    for name, mode, devices in (("one", "jit", 1), ("jit8", "jit", 8), ("pmap8", "pmap", 8)):
+        run_config = config.copy_and_resolve_references()
+        run_config.parallel.mode, run_config.parallel.num_devices = mode, devices
+        mesh = train.make_mesh(run_config)
+        step = train.make_train_step(run_config, tx, mesh, with_grads=True)
+        state = train.create_train_state(variables, tx, jax.random.key_data(jax.random.key(1)))
+        state, metrics = step(
+            train.place_state(state, mesh, mode), train.shard_batch(host_batch, mesh, mode)
+        )
+        results[name] = jax.tree.map(
+            np.asarray,
+            train.unreplicate((state.params, metrics["grads"], metrics["loss"]), mode),
+        )
+    params_1, grads_1, loss_1 = results["one"]
+    assert np.isfinite(loss_1) and loss_1 > 0
+    moved = jax.tree.map(lambda a, b: float(np.abs(a - b).max()), params_1, variables["params"])
+    assert max(jax.tree.leaves(moved)) > 0
+    grad_scale = max(float(np.abs(g).max()) for g in jax.tree.leaves(grads_1))
+    noise = 1e-6 * grad_scale
+    flat_1 = jax.tree_util.tree_leaves_with_path(params_1)
+    for name in ("jit8", "pmap8"):
+        params, grads, loss = results[name]
+        np.testing.assert_allclose(loss, loss_1, rtol=1e-5, err_msg=name)
+        for (path, p_1), g_1, p, g in zip(
+            flat_1,
+            jax.tree.leaves(grads_1),
+            jax.tree.leaves(params),
+            jax.tree.leaves(grads),
+            strict=True,
+        ):
+            where = f"{name} {jax.tree_util.keystr(path)}"
+            np.testing.assert_allclose(g, g_1, rtol=1e-4, atol=noise, err_msg=where)
+            real = np.abs(g_1) > 100 * noise
+            np.testing.assert_allclose(p[real], p_1[real], rtol=1e-5, atol=1e-9, err_msg=where)
+    num_real = sum(int((np.abs(g) > 100 * noise).sum()) for g in jax.tree.leaves(grads_1))
+    assert num_real > 0.5 * sum(g.size for g in jax.tree.leaves(grads_1))
+
+
+if __name__ == "__main__":
+    pytest.main([__file__, "-q"])

@@ -1,0 +1,211 @@
+"""experiments/train.py end to end on a tiny synthetic world: a smoke run with resume, a
+non-finite stop that leaves the last good checkpoint intact, and a run killed with
+SIGKILL that resumes with the same losses as an uninterrupted one.
+
+Every run here uses the `smoke` preset of experiments/configs/synthetic.py (a shrunk
+nano) so that the compiled step is shared (persistent compilation cache) by the runs.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from bevjax import train as train_lib
+from experiments import train as train_script
+from experiments.configs import synthetic
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CACHE = os.path.join(REPO, ".jax_cache")
+
+
+def _read_metrics(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _losses(records):
+    return {r["step"]: r["loss"] for r in records if "loss" in r}
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    """The smoke world (3 scenes x 5 keyframes, 96x54 images), generated once."""
+    root = str(tmp_path_factory.mktemp("synthetic_smoke"))
+    from bevjax import data
+
+    data.make_source(smoke_config(root), "train")
+    return root
+
+
+def smoke_config(root, steps=6):
+    config = synthetic.get_config(f"smoke,steps={steps},root={root}")
+    config.train.checkpoint_every = 2
+    config.train.log_every = 1
+    return config
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(data_root, tmp_path_factory):
+    """A 6-step run in this process: the reference losses."""
+    workdir = str(tmp_path_factory.mktemp("uninterrupted"))
+    result = train_script.train_and_evaluate(smoke_config(data_root), workdir)
+    return workdir, result
+
+
+def test_smoke_run_writes_metrics_checkpoints_and_eval(uninterrupted):
+    workdir, result = uninterrupted
+    records = _read_metrics(workdir)
+    losses = _losses(records)
+    assert sorted(losses) == [1, 2, 3, 4, 5, 6]
+    assert all(np.isfinite(v) for v in losses.values())
+    assert all({"step", "loss", "lr", "clips_per_s"} <= set(r) for r in records if "loss" in r)
+    assert result["step"] == 6 and 0.0 <= result["eval"]["NDS"] <= 1.0
+    assert os.path.isfile(os.path.join(workdir, "eval_6.json"))
+    assert os.path.isfile(os.path.join(workdir, "results_6.json"))
+    steps = train_lib.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps()
+    assert steps == [2, 4, 6]
+
+
+class _Crash(Exception):
+    pass
+
+
+class _CrashAfter:
+    """A train iterator that raises (the process "crashes") when asked for batch n + 1."""
+
+    def __init__(self, iterator, batches):
+        self.iterator, self.batches, self.count = iterator, batches, 0
+
+    def __next__(self):
+        if self.count == self.batches:
+            raise _Crash
+        self.count += 1
+        return next(self.iterator)
+
+    def get_state(self):
+        return self.iterator.get_state()
+
+    def set_state(self, state):
+        self.iterator.set_state(state)
+
+
+def test_crash_and_rerun_in_process_continues_exactly(data_root, uninterrupted, tmp_path):
+    """A run that dies after 5 steps resumes from its step-4 checkpoint; steps 5 and 6
+    then match the uninterrupted run, and the data order carries on."""
+    config = smoke_config(data_root)
+    workdir = str(tmp_path / "crashed")
+    iterator = _CrashAfter(train_script.make_train_iterator(config), batches=5)
+    with pytest.raises(_Crash):
+        train_script.train_and_evaluate(config, workdir, train_iterator=iterator)
+    checkpoints = os.path.join(workdir, "checkpoints")
+    assert train_lib.Checkpointer(checkpoints).all_steps() == [2, 4]
+    train_script.train_and_evaluate(smoke_config(data_root), workdir)
+    records = _read_metrics(workdir)
+    reference = _losses(_read_metrics(uninterrupted[0]))
+    steps = [r["step"] for r in records if "loss" in r]
+    assert steps == [1, 2, 3, 4, 5, 5, 6]  # step 5 done again after the restore from 4
+    losses = _losses(records)
+    for step in (5, 6):
+        np.testing.assert_allclose(losses[step], reference[step], rtol=1e-6)
+
+
+class _PoisonAfter:
+    """A train iterator whose batches turn non-finite after `good` batches."""
+
+    def __init__(self, iterator, good):
+        self.iterator, self.good, self.count = iterator, good, 0
+
+    def __next__(self):
+        batch = dict(next(self.iterator))
+        self.count += 1
+        if self.count > self.good:
+            batch["can_bus"] = np.full_like(batch["can_bus"], np.nan)
+        return batch
+
+    def get_state(self):
+        return self.iterator.get_state()
+
+    def set_state(self, state):
+        self.iterator.set_state(state)
+
+
+def test_nonfinite_stop_keeps_last_good_checkpoint(data_root, tmp_path):
+    config = smoke_config(data_root)
+    config.train.max_nonfinite_in_a_row = 2
+    workdir = str(tmp_path / "nonfinite")
+    iterator = _PoisonAfter(train_script.make_train_iterator(config), good=2)
+    with pytest.raises(train_lib.NonFiniteError, match="2 non-finite updates in a row"):
+        train_script.train_and_evaluate(config, workdir, train_iterator=iterator)
+    checkpoints = os.path.join(workdir, "checkpoints")
+    assert train_lib.Checkpointer(checkpoints).all_steps() == [2]
+    variables, step = train_script.load_variables(config, checkpoints)
+    assert step == 2
+    import jax
+
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(variables))
+
+
+def _train_command(root, workdir):
+    return [
+        sys.executable, "-m", "experiments.train",
+        "--config", f"experiments/configs/synthetic.py:smoke,steps=6,root={root}",
+        "--config.train.checkpoint_every=2", "--config.train.log_every=1",
+        "--workdir", workdir,
+    ]  # fmt: skip
+
+
+def test_sigkill_then_restart_resumes_with_same_losses(data_root, uninterrupted, tmp_path):
+    """SIGKILL mid-run; a half-written later checkpoint is planted as a killed save
+    leaves it; the restart restores the latest complete one and reproduces the
+    uninterrupted losses from there on."""
+    workdir = str(tmp_path / "killed")
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=CACHE, JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = os.pathsep.join([REPO, env.get("PYTHONPATH", "")])
+    process = subprocess.Popen(
+        _train_command(data_root, workdir), cwd=REPO, env=env,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    metrics_path = os.path.join(workdir, "metrics.jsonl")
+    deadline = time.time() + 240
+    try:
+        # Kill once the step-2 checkpoint is complete (orbax renamed its temporary
+        # directory) and training went on past it, wherever the later save then is.
+        first_checkpoint = os.path.join(workdir, "checkpoints", "2")
+        while time.time() < deadline and process.poll() is None:
+            if os.path.isdir(first_checkpoint) and os.path.exists(metrics_path):
+                if max(_losses(_read_metrics(workdir)), default=0) >= 3:
+                    break
+            time.sleep(0.02)
+        assert process.poll() is None, f"training ended early: {process.stderr.read()[-2000:]}"
+        process.send_signal(signal.SIGKILL)
+    finally:
+        process.wait()
+        process.stderr.close()
+    assert process.returncode == -signal.SIGKILL
+    killed_records = len(_read_metrics(workdir))
+    checkpoints = os.path.join(workdir, "checkpoints")
+    complete = train_lib.Checkpointer(checkpoints).all_steps()
+    assert complete and max(complete) < 6
+    # What a save killed half-way leaves: orbax's temporary directory, never renamed.
+    partial = os.path.join(checkpoints, f"{max(complete) + 2}.orbax-checkpoint-tmp-99")
+    os.makedirs(os.path.join(partial, "state"))
+    with open(os.path.join(partial, "state", "garbage"), "wb") as f:
+        f.write(b"\0" * 64)
+
+    out = subprocess.run(
+        _train_command(data_root, workdir), cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    resumed = _losses(_read_metrics(workdir)[killed_records:])
+    reference = _losses(_read_metrics(uninterrupted[0]))
+    assert min(resumed) == max(complete) + 1  # restored from the last complete checkpoint
+    assert sorted(resumed) == list(range(max(complete) + 1, 7))
+    for step, loss in resumed.items():
+        np.testing.assert_allclose(loss, reference[step], rtol=1e-6, err_msg=f"step {step}")
+    assert not os.path.exists(partial)

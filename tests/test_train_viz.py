@@ -1,0 +1,50 @@
+"""bevjax.viz: box corners by hand, wireframes land where lidar2img projects them."""
+
+import numpy as np
+
+from bevjax import geometry, viz
+
+
+def test_box_corners_hand_computed():
+    box = np.array([[1.0, 2.0, 1.0, 2.0, 4.0, 2.0, np.pi / 2, 0.0, 0.0]])  # length along +y
+    corners = viz.box_corners(box)[0]
+    expected_footprint = {(2.0, 4.0), (0.0, 4.0), (0.0, 0.0), (2.0, 0.0)}
+    assert {tuple(np.round(c[:2], 6)) for c in corners[:4]} == expected_footprint
+    np.testing.assert_allclose(corners[0, :2], [0.0, 4.0], atol=1e-9)  # front-left first
+    np.testing.assert_allclose(corners[:4, 2], 0.0)
+    np.testing.assert_allclose(corners[4:, 2], 2.0)
+
+
+def test_wireframe_drawn_at_projected_corners():
+    """A front camera of the nuScenes-like rig (scaled): each visible corner's projected
+    pixel is painted in the box colour."""
+    rig = geometry.nuscenes_like_rig(0.1)
+    lidar2img = rig["ego2img"][0]  # CAM_FRONT, ego frame
+    height, width = rig["image_hw"]
+    image = np.zeros((height, width, 3), np.uint8)
+    box = np.array([[15.0, 0.5, 0.8, 2.0, 4.0, 1.6, 0.3, 0.0, 0.0]])
+    drawn = viz.draw_on_camera(image, lidar2img, box, [(255, 0, 0)])
+    corners = viz.box_corners(box)[0]
+    projected = np.concatenate([corners, np.ones((8, 1))], 1) @ lidar2img.T
+    pixels = projected[:, :2] / projected[:, 2:3]
+    for u, v in pixels:
+        col, row = int(u), int(v)
+        patch = drawn[max(row - 1, 0) : row + 2, max(col - 1, 0) : col + 2, 0]
+        assert patch.max() > 100, (u, v)
+    assert drawn[..., 1:].max() == 0  # only the box colour was used
+
+
+def test_detection_figure_layout():
+    rig = geometry.nuscenes_like_rig(0.1)
+    height, width = rig["image_hw"]
+    frame = {
+        "images": np.zeros((6, height, width, 3), np.uint8),
+        "lidar2img": rig["ego2img"],
+        "gt_boxes": np.array([[10.0, 0.0, 0.8, 2.0, 4.0, 1.6, 0.0, 0.0, 0.0]] * 2),
+        "gt_labels": np.array([0, -1]),
+    }
+    boxes = np.array([[10.5, 0.2, 0.8, 2.0, 4.0, 1.6, 0.1, 0.0, 0.0]])
+    figure = viz.detection_figure(frame, boxes, np.array([0]), np.array([0.9]), camera_width=160)
+    tile_height = int(round(height * 160 / width))
+    assert figure.shape == (2 * tile_height, 3 * 160 + 2 * tile_height, 3)
+    assert figure.dtype == np.uint8
