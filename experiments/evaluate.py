@@ -5,7 +5,9 @@
       --version v1.0-trainval --split val --out_dir /tmp/eval
   # ... or against a GT file in the result format (+ num_pts, optional ego_translations):
   python -m experiments.evaluate --results results.json --gt gt.json --out_dir /tmp/eval
-  # A checkpoint (runs the model over the source first): see `evaluate_checkpoint`.
+  # A training checkpoint, run over the held-out split of its config's data:
+  python -m experiments.evaluate --config experiments/configs/synthetic.py:nano \
+      --checkpoint runs/demo/temporal/checkpoints --out_dir /tmp/eval
 
 Writes `metrics.json` (NaN as null) and `metrics.md` into --out_dir and prints the
 plain-text table (NDS, mAP, mATE, mASE, mAOE, mAVE, mAAE and per class). With
@@ -24,6 +26,7 @@ from absl import app, flags
 
 from bevjax.eval import detection as det
 from bevjax.eval import visibility as visibility_lib
+from experiments import train as train_script  # defines --config (FILE.py:PRESET)
 
 flags.DEFINE_string("results", None, "Result file (official nuScenes detection format).")
 flags.DEFINE_string("checkpoint", None, "Checkpoint directory (instead of --results).")
@@ -127,36 +130,44 @@ def evaluate_result_file(
     return metrics, extra
 
 
-def evaluate_checkpoint(checkpoint: str, gt_path: str, version: str, split: str | None):
-    """Run a checkpoint over the source, then evaluate. Not available yet: it needs the
-    checkpoint restore and the streaming predict loop of `bevjax.train` / `bevjax.predict`
-    (the training engineer's); it will build results with `detection.to_result_json`
-    and call `det.evaluate` like `evaluate_result_file`."""
-    raise NotImplementedError(
-        "--checkpoint evaluation is not wired yet (needs bevjax.train checkpoint restore "
-        "and bevjax.predict); write a result file with the predict script and pass --results"
-    )
+def evaluate_checkpoint(checkpoint: str, config, split: str | None):
+    """Stream the held-out frames of `config.data` through the checkpoint's model (the
+    history state carried frame to frame) and score them like `evaluate_result_file`.
+
+    Returns (metrics, extra) where extra holds the restored step and the detections in
+    the result format (written as results.json next to the metrics).
+    """
+    variables, step = train_script.load_variables(config, checkpoint)
+    frames = train_script.eval_frames(config, split or "val")
+    metrics, results, _ = train_script.evaluate_detections(config, variables, frames)
+    return metrics, {"checkpoint_step": step, "results": results}
 
 
 def main(argv):
     del argv
     if bool(FLAGS.results) == bool(FLAGS.checkpoint):
         raise app.UsageError("give exactly one of --results or --checkpoint")
-    if not FLAGS.gt:
-        raise app.UsageError("--gt is required (nuScenes root or GT json)")
     split = FLAGS.split or None
     if FLAGS.checkpoint:
-        metrics, extra = evaluate_checkpoint(FLAGS.checkpoint, FLAGS.gt, FLAGS.version, split)
+        if FLAGS.config is None:
+            raise app.UsageError("--checkpoint needs --config FILE.py:PRESET (the model and data)")
+        metrics, extra = evaluate_checkpoint(FLAGS.checkpoint, FLAGS.config, split)
+        results = extra.pop("results")
     else:
+        if not FLAGS.gt:
+            raise app.UsageError("--gt is required (nuScenes root or GT json)")
         metrics, extra = evaluate_result_file(
             FLAGS.results, FLAGS.gt, FLAGS.version, split, FLAGS.visibility
         )
+        results = None
     print(det.format_table(metrics))
     if "visibility" in extra:
         recall = extra["visibility"]["recall"]
         print("\nrecall by visibility: " + "  ".join(f"{k}: {v:.3f}" for k, v in recall.items()))
     if FLAGS.out_dir:
         write_report(metrics, FLAGS.out_dir, extra)
+        if results is not None:
+            det.save_results(os.path.join(FLAGS.out_dir, "results.json"), results)
         print(f"\nwrote {FLAGS.out_dir}/metrics.json and metrics.md")
 
 

@@ -72,6 +72,20 @@ def test_smoke_run_writes_metrics_checkpoints_and_eval(uninterrupted):
     assert steps == [2, 4, 6]
 
 
+def test_checkpoint_evaluation_reproduces_the_final_eval(data_root, uninterrupted):
+    """experiments/evaluate.py --checkpoint restores the last checkpoint and re-streams the
+    held-out frames: the same metrics as the evaluation written at the end of training."""
+    from experiments import evaluate as evaluate_cli
+
+    workdir, result = uninterrupted
+    metrics, extra = evaluate_cli.evaluate_checkpoint(
+        os.path.join(workdir, "checkpoints"), smoke_config(data_root), "val"
+    )
+    assert extra["checkpoint_step"] == 6
+    for key in ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE"):
+        np.testing.assert_allclose(metrics[key], result["eval"][key], rtol=1e-6, err_msg=key)
+
+
 class _Crash(Exception):
     pass
 
