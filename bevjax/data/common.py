@@ -13,6 +13,7 @@ Conventions (see DESIGN.md, the frame contract):
 
 from __future__ import annotations
 
+import json
 import os
 
 import cv2
@@ -95,6 +96,19 @@ MAX_VELOCITY_TIME_DIFF = 1.5
 
 class DataFormatError(ValueError):
     """A data file is missing, corrupt or inconsistent; the message names the file."""
+
+
+def read_json(path: str, expected_type: type, what: str):
+    """The JSON document at `path`, which must be an `expected_type` (list or dict);
+    `DataFormatError` naming the file otherwise. `what` describes the expected content."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except json.JSONDecodeError as e:
+        raise DataFormatError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(data, expected_type):
+        raise DataFormatError(f"{path}: expected {what}")
+    return data
 
 
 # ------------------------------------------------------------------ images

@@ -42,6 +42,7 @@ from bevjax.data.common import (
     devkit_velocity,
     global_boxes_to_bev,
     read_image,
+    read_json,
 )
 
 TABLES = (
@@ -73,14 +74,7 @@ class _Tables:
             path = os.path.join(self.dir, f"{table}.json")
             if not os.path.isfile(path):
                 raise DataFormatError(f"missing nuScenes table {path}")
-            try:
-                with open(path) as f:
-                    rows = json.load(f)
-            except json.JSONDecodeError as e:
-                raise DataFormatError(f"{path}: not valid JSON ({e})") from e
-            if not isinstance(rows, list):
-                raise DataFormatError(f"{path}: expected a JSON list of records")
-            self.rows[table] = rows
+            rows = self.rows[table] = read_json(path, list, "a JSON list of records")
             try:
                 self.by_token[table] = {r["token"]: r for r in rows}
             except (KeyError, TypeError) as e:

@@ -18,7 +18,7 @@ import json
 import os
 from collections.abc import Sequence
 
-from bevjax.data.common import DataFormatError
+from bevjax.data.common import read_json
 
 OFFICIAL_SPLITS_FILE = os.path.join(os.path.dirname(__file__), "nuscenes_splits.json")
 
@@ -44,13 +44,7 @@ def _user_splits(root: str, version: str) -> dict[str, list[str]] | None:
     path = os.path.join(root, "splits.json")
     if not os.path.isfile(path):
         return None
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except json.JSONDecodeError as e:
-        raise DataFormatError(f"{path}: not valid JSON ({e})") from e
-    if not isinstance(data, dict):
-        raise DataFormatError(f"{path}: expected an object of split name -> scene names")
+    data = read_json(path, dict, "an object of split name -> scene names")
     if version in data:
         data = data[version]
     elif any(isinstance(v, dict) for v in data.values()):
