@@ -30,7 +30,8 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.backbone_style = "pytorch" if preset in ("nano", "tiny") else "caffe"
     m.backbone_out_indices = (1, 2, 3) if preset == "base" else (3,)  # 3 = C5
     m.backbone_dcn = False  # DCNv2 in stages 3-4 (small/base in SPEC 1): not built yet
-    m.cnn_widths = (16, 32, 64, 128)  # SmallCNN stages (stride 2 each)
+    m.cnn_widths = (16, 32, 64, 128)  # SmallCNN stages
+    m.cnn_strides = ()  # SmallCNN stride per stage (output stride = product); () = all 2
     m.fpn_levels = 4 if preset == "base" else 1
     # Normalisation inside the model (uint8 RGB in); caffe style is BGR with std 1.
     if m.backbone_style == "caffe":
@@ -55,6 +56,11 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.post_center_range = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # = POST_CENTER_RANGE
     m.max_detections = 300
     m.dropout = 0.1
+    # Auxiliary BEV centre-heatmap head (CenterPoint-style, not in the paper): dense
+    # supervision of the encoder that speeds up early training; nano turns it on.
+    m.heatmap_head = False
+    # SCA offset-bias init scale (1: the reference ring of up to 8 feature pixels).
+    m.sca_offset_init_scale = 1.0
     m.dtype = "float32"  # compute dtype: 'float32' | 'bfloat16' (params stay float32)
 
     # Ablations (paper tables): sca 'local' | 'points' | 'global'; temporal False is
@@ -154,6 +160,7 @@ def _train_config(preset: str) -> ml_collections.ConfigDict:
     t.loss.code_weights = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
     t.loss.match_cls_weight = 2.0
     t.loss.match_box_weight = 0.25
+    t.loss.heatmap_weight = 1.0  # used only with config.model.heatmap_head
     return t
 
 

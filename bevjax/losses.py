@@ -255,3 +255,95 @@ def detection_loss(
         "matched_gt": matched_gt[-1],
     }
     return loss, aux
+
+
+# ------------------------------------------------------------- auxiliary BEV heatmap
+def gaussian_radius(length: jax.Array, width: jax.Array, min_overlap: float = 0.1) -> jax.Array:
+    """CenterNet's heatmap radius (in cells) of a box `length x width` cells: the
+    smallest of the three corner-shift radii at which a shifted box keeps IoU
+    `min_overlap` (the formulas as CenterNet / CenterPoint use them)."""
+    b1 = length + width
+    c1 = width * length * (1.0 - min_overlap) / (1.0 + min_overlap)
+    r1 = (b1 + jnp.sqrt(jnp.maximum(b1**2 - 4.0 * c1, 0.0))) / 2.0
+    b2 = 2.0 * (length + width)
+    c2 = (1.0 - min_overlap) * width * length
+    r2 = (b2 + jnp.sqrt(jnp.maximum(b2**2 - 16.0 * c2, 0.0))) / 2.0
+    a3 = 4.0 * min_overlap
+    b3 = -2.0 * min_overlap * (length + width)
+    c3 = (min_overlap - 1.0) * width * length
+    r3 = (b3 + jnp.sqrt(jnp.maximum(b3**2 - 4.0 * a3 * c3, 0.0))) / 2.0
+    return jnp.minimum(jnp.minimum(r1, r2), r3)
+
+
+def heatmap_targets(
+    gt_boxes: jax.Array,
+    gt_labels: jax.Array,
+    bev_hw: tuple[int, int],
+    num_classes: int,
+    pc_range: tuple[float, ...] = geometry.PC_RANGE,
+    min_radius: int = 2,
+    min_overlap: float = 0.1,
+) -> tuple[jax.Array, jax.Array]:
+    """CenterPoint-style centre heatmaps of one batch.
+
+    gt_boxes [B, M, 9] (BEV frame), gt_labels [B, M] (-1 padding) ->
+    (targets [B, H*W, classes] in [0, 1], num_peaks [] float32). Each GT box whose centre
+    lies on the grid puts a Gaussian on its class channel, centred on the cell that holds
+    its centre (value 1 there), sigma = (2r + 1) / 6 cells and cut to |dx|, |dy| <= r with
+    r = max(min_radius, floor(gaussian_radius(l, w))); overlaps keep the maximum.
+    """
+    height, width = bev_hw
+    x0, y0, _, x1, y1, _ = (float(v) for v in pc_range)
+    cell_x, cell_y = (x1 - x0) / width, (y1 - y0) / height
+    boxes = gt_boxes.astype(jnp.float32)
+    col = jnp.floor((boxes[..., 0] - x0) / cell_x)  # [B, M]
+    row = jnp.floor((boxes[..., 1] - y0) / cell_y)
+    on_grid = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    present = (gt_labels >= 0) & on_grid & jnp.all(jnp.isfinite(boxes[..., :6]), -1)
+    size_w, size_l = boxes[..., 3] / cell_x, boxes[..., 4] / cell_y
+    radius = jnp.maximum(float(min_radius), jnp.floor(gaussian_radius(size_l, size_w, min_overlap)))
+    radius = jnp.where(present, radius, 0.0)
+    sigma = (2.0 * radius + 1.0) / 6.0
+
+    cols = jnp.arange(width, dtype=jnp.float32)
+    rows = jnp.arange(height, dtype=jnp.float32)
+    dx = cols[None, None, None, :] - col[..., None, None]  # [B, M, 1, W]
+    dy = rows[None, None, :, None] - row[..., None, None]  # [B, M, H, 1]
+    r = radius[..., None, None]
+    inside = (jnp.abs(dx) <= r) & (jnp.abs(dy) <= r) & present[..., None, None]
+    value = jnp.exp(-(dx**2 + dy**2) / (2.0 * sigma[..., None, None] ** 2))
+    value = jnp.where(inside, value, 0.0).reshape(*boxes.shape[:2], height * width)  # [B,M,HW]
+    one_hot = jax.nn.one_hot(jnp.where(present, gt_labels, -1), num_classes)  # [B, M, C]
+    targets = jnp.max(value[..., None] * one_hot[:, :, None, :], axis=1)  # [B, HW, C]
+    return targets, present.sum().astype(jnp.float32)
+
+
+def heatmap_loss(
+    logits: jax.Array,
+    gt_boxes: jax.Array,
+    gt_labels: jax.Array,
+    config: ml_collections.ConfigDict,
+    *,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """Weighted penalty-reduced focal loss (CenterNet: alpha 2, beta 4) of the auxiliary
+    heatmap, normalised by the number of peaks in the global batch.
+
+    logits [B, H*W, classes] from `BEVHeatmapHead`; gt_boxes [B, M, 9]; gt_labels [B, M].
+    Returns config.train.loss.heatmap_weight x the loss (this device's share under pmap:
+    psum it over `axis_name`).
+    """
+    m = config.model
+    targets, num_peaks = heatmap_targets(
+        gt_boxes, gt_labels, tuple(m.bev_hw), logits.shape[-1], tuple(m.pc_range)
+    )
+    if axis_name is not None:
+        num_peaks = lax.psum(num_peaks, axis_name)
+    logits = logits.astype(jnp.float32)
+    prob = jax.nn.sigmoid(logits)
+    log_p, log_not_p = jax.nn.log_sigmoid(logits), jax.nn.log_sigmoid(-logits)
+    peak = targets >= 1.0
+    pos = -log_p * (1.0 - prob) ** 2
+    neg = -log_not_p * prob**2 * (1.0 - targets) ** 4
+    total = jnp.where(peak, pos, neg).sum()
+    return config.train.loss.heatmap_weight * total / jnp.maximum(num_peaks, 1.0)

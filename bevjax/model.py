@@ -23,7 +23,7 @@ import ml_collections
 from bevjax import geometry
 from bevjax.nn.backbone import build_backbone
 from bevjax.nn.encoder import BEVEncoder
-from bevjax.nn.heads import DetectionHead
+from bevjax.nn.heads import BEVHeatmapHead, DetectionHead
 from bevjax.nn.neck import FPN
 
 # The frame keys the model reads (others, e.g. gt_boxes or sample_token, are ignored).
@@ -57,6 +57,7 @@ class BEVFormer(nn.Module):
     backbone_out_indices: tuple[int, ...] = (3,)
     backbone_dcn: bool = False
     cnn_widths: tuple[int, ...] = (16, 32, 64, 128)
+    cnn_strides: tuple[int, ...] = ()  # SmallCNN strides, () = 2 at every stage
     fpn_levels: int = 1
     image_mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
     image_std: tuple[float, float, float] = (58.395, 57.12, 57.375)
@@ -81,6 +82,8 @@ class BEVFormer(nn.Module):
     offsets_from: str = "query_and_history"
     pc_range: tuple[float, ...] = geometry.PC_RANGE
     dropout: float = 0.1
+    heatmap_head: bool = False  # auxiliary BEV centre heatmap (training aid, not in the paper)
+    sca_offset_init_scale: float = 1.0
     dtype: Any = jnp.float32
 
     def setup(self):
@@ -90,6 +93,7 @@ class BEVFormer(nn.Module):
             out_indices=self.backbone_out_indices,
             dcn=self.backbone_dcn,
             cnn_widths=self.cnn_widths,
+            cnn_strides=self.cnn_strides,
             dtype=self.dtype,
         )
         self.neck = FPN(self.embed_dims, self.fpn_levels, self.dtype)
@@ -111,6 +115,7 @@ class BEVFormer(nn.Module):
             image_hw=tuple(self.image_hw),
             dropout=self.dropout,
             dtype=self.dtype,
+            sca_offset_init_scale=self.sca_offset_init_scale,
         )
         self.head = DetectionHead(
             num_queries=self.num_queries,
@@ -124,6 +129,8 @@ class BEVFormer(nn.Module):
             dropout=self.dropout,
             dtype=self.dtype,
         )
+        if self.heatmap_head:
+            self.heatmap = BEVHeatmapHead(self.num_classes, self.embed_dims, self.dtype)
 
     def image_features(self, images: jax.Array) -> list[jax.Array]:
         """images [B, N, H, W, 3] uint8 RGB -> levels [B, N, h_l, w_l, C]."""
@@ -163,7 +170,8 @@ class BEVFormer(nn.Module):
         [B, Q, C] (already aligned), history_valid [B] bool.
 
         Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
-        'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32).
+        'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32), and with
+        `heatmap_head` 'bev_heatmap' [B, H*W, classes] logits.
         """
         deterministic = not train
         features = self.image_features(images)
@@ -175,6 +183,8 @@ class BEVFormer(nn.Module):
             cls_logits, box_code = self.head(bev, tuple(self.bev_hw), deterministic)
             outputs["cls_logits"] = cls_logits
             outputs["box_code"] = box_code
+            if self.heatmap_head:
+                outputs["bev_heatmap"] = self.heatmap(bev, tuple(self.bev_hw))
         return outputs
 
 
@@ -189,6 +199,7 @@ def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
         backbone_out_indices=tuple(m.backbone_out_indices),
         backbone_dcn=bool(m.backbone_dcn),
         cnn_widths=tuple(m.cnn_widths),
+        cnn_strides=tuple(m.get("cnn_strides", ())),
         fpn_levels=int(m.fpn_levels),
         image_mean=tuple(m.image_mean),
         image_std=tuple(m.image_std),
@@ -212,6 +223,8 @@ def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
         offsets_from=m.offsets_from,
         pc_range=tuple(m.pc_range),
         dropout=float(m.dropout),
+        heatmap_head=bool(m.get("heatmap_head", False)),
+        sca_offset_init_scale=float(m.get("sca_offset_init_scale", 1.0)),
         dtype=_DTYPES[m.dtype],
     )
 

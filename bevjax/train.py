@@ -292,6 +292,15 @@ def train_step(
             axis_name=axis_name,
             mesh=mesh,
         )
+        if "bev_heatmap" in outputs:  # the auxiliary dense head (config.model.heatmap_head)
+            aux["loss_heatmap"] = losses.heatmap_loss(
+                outputs["bev_heatmap"],
+                batch["gt_boxes"][:, -1],
+                batch["gt_labels"][:, -1],
+                config,
+                axis_name=axis_name,
+            )
+            loss = loss + aux["loss_heatmap"]
         return loss, aux
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -299,6 +308,8 @@ def train_step(
         loss, grads = lax.psum((loss, grads), axis_name)
         aux = dict(aux, loss_cls=lax.psum(aux["loss_cls"], axis_name))
         aux = dict(aux, loss_box=lax.psum(aux["loss_box"], axis_name))
+        if "loss_heatmap" in aux:
+            aux = dict(aux, loss_heatmap=lax.psum(aux["loss_heatmap"], axis_name))
 
     finite = jnp.isfinite(loss) & _all_finite(grads)
     updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
@@ -326,6 +337,8 @@ def train_step(
         "finite": finite,
         "nonfinite_in_a_row": new_state.nonfinite_in_a_row,
     }
+    if "loss_heatmap" in aux:
+        metrics["loss_heatmap"] = aux["loss_heatmap"]
     if with_grads:
         metrics["grads"] = grads
     return new_state, metrics

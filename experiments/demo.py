@@ -36,7 +36,7 @@ from experiments import train as train_script
 from experiments.configs import synthetic
 from scripts.predict_mcap import predict_mcap
 
-_STEPS = flags.DEFINE_integer("demo_steps", 1000, "Training steps of each of the two models.")
+_STEPS = flags.DEFINE_integer("demo_steps", 800, "Training steps of each of the two models.")
 _WORKDIR = flags.DEFINE_string("demo_workdir", "runs/demo", "Output directory.")
 _FRESH = flags.DEFINE_bool("demo_fresh", False, "Delete earlier demo runs first.")
 _STATIC = flags.DEFINE_bool("demo_static", True, "Also train the static model (mAVE).")

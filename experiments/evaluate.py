@@ -12,6 +12,10 @@
 Writes `metrics.json` (NaN as null) and `metrics.md` into --out_dir and prints the
 plain-text table (NDS, mAP, mATE, mASE, mAOE, mAVE, mAAE and per class). With
 --visibility also the recall by visibility bin (needs `visibility` in the GT).
+
+Does the model read its cameras? `--blank_images` evaluates the checkpoint with every
+camera image replaced by mid-grey: a model that uses its images falls towards the
+untrained score, one that has only learned a prior of where objects sit keeps its score.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import os
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import numpy as np
 from absl import app, flags
 
 from bevjax.eval import detection as det
@@ -35,6 +40,9 @@ flags.DEFINE_string("version", "v1.0-trainval", "nuScenes version (with a root -
 flags.DEFINE_string("split", "val", "Split name (with a root --gt); '' for all scenes.")
 flags.DEFINE_string("out_dir", None, "Where metrics.json and metrics.md go.")
 flags.DEFINE_bool("visibility", False, "Also report recall by visibility bin.")
+flags.DEFINE_bool(
+    "blank_images", False, "With --checkpoint: replace every camera image by mid-grey (128)."
+)
 FLAGS = flags.FLAGS
 
 
@@ -130,17 +138,28 @@ def evaluate_result_file(
     return metrics, extra
 
 
-def evaluate_checkpoint(checkpoint: str, config, split: str | None):
+def blank_images(frames: Iterable[Mapping[str, Any]], value: int = 128):
+    """The same frames with every camera image set to `value` (everything else kept)."""
+    for frame in frames:
+        frame = dict(frame)
+        frame["images"] = np.full_like(np.asarray(frame["images"]), value)
+        yield frame
+
+
+def evaluate_checkpoint(checkpoint: str, config, split: str | None, blank: bool = False):
     """Stream the held-out frames of `config.data` through the checkpoint's model (the
-    history state carried frame to frame) and score them like `evaluate_result_file`.
+    history state carried frame to frame) and score them like `evaluate_result_file`;
+    `blank` feeds grey images instead (see `blank_images`).
 
     Returns (metrics, extra) where extra holds the restored step and the detections in
     the result format (written as results.json next to the metrics).
     """
     variables, step = train_script.load_variables(config, checkpoint)
     frames = train_script.eval_frames(config, split or "val")
+    if blank:
+        frames = blank_images(frames)
     metrics, results, _ = train_script.evaluate_detections(config, variables, frames)
-    return metrics, {"checkpoint_step": step, "results": results}
+    return metrics, {"checkpoint_step": step, "results": results, "blank_images": blank}
 
 
 def main(argv):
@@ -151,9 +170,13 @@ def main(argv):
     if FLAGS.checkpoint:
         if FLAGS.config is None:
             raise app.UsageError("--checkpoint needs --config FILE.py:PRESET (the model and data)")
-        metrics, extra = evaluate_checkpoint(FLAGS.checkpoint, FLAGS.config, split)
+        metrics, extra = evaluate_checkpoint(
+            FLAGS.checkpoint, FLAGS.config, split, FLAGS.blank_images
+        )
         results = extra.pop("results")
     else:
+        if FLAGS.blank_images:
+            raise app.UsageError("--blank_images needs --checkpoint (it changes the inputs)")
         if not FLAGS.gt:
             raise app.UsageError("--gt is required (nuScenes root or GT json)")
         metrics, extra = evaluate_result_file(

@@ -250,3 +250,53 @@ def test_bad_shapes_raise(config):
             jnp.zeros((2, 4), jnp.int32),
             config,
         )
+
+
+# ----------------------------------------------------------------- auxiliary heatmap
+def test_gaussian_radius_hand_computed():
+    """10 x 10 cells at overlap 0.1: r1 = (20 + sqrt(400 - 4 * 90 / 1.1)) / 2 = 14.26,
+    r2 = (40 + sqrt(1600 - 16 * 90)) / 2 = 26.32, r3 = (-4 + sqrt(16 + 1.6 * 90)) / 2."""
+    radius = float(losses.gaussian_radius(jnp.float32(10.0), jnp.float32(10.0), 0.1))
+    np.testing.assert_allclose(radius, (-4.0 + np.sqrt(160.0)) / 2.0, rtol=1e-6)
+
+
+def test_heatmap_targets_hand_computed():
+    """Peaks on the cells that hold the centres, Gaussian values sigma = 5/6 cell around
+    them (radius 2 for boxes of a few metres on 2.048 m cells), nothing else."""
+    boxes = np.zeros((1, 4, 9), np.float32)
+    boxes[0, 0, :6] = (0.5, 0.5, 0.0, 1.9, 4.5, 1.5)  # car: cell (row 25, col 25)
+    boxes[0, 1, :6] = (10.0, -20.0, 0.0, 0.7, 0.7, 1.7)  # pedestrian: (15, 29)
+    boxes[0, 2, :6] = (60.0, 0.0, 0.0, 2.0, 4.0, 1.5)  # off the grid
+    labels = np.array([[0, 8, 0, -1]], np.int32)  # the last one is padding
+    targets, num_peaks = losses.heatmap_targets(
+        jnp.asarray(boxes), jnp.asarray(labels), (50, 50), 10
+    )
+    targets = np.asarray(targets).reshape(50, 50, 10)
+    assert float(num_peaks) == 2
+    sigma = 5.0 / 6.0
+
+    def expected(dy, dx):
+        return np.exp(-(dx**2 + dy**2) / (2 * sigma**2)) if max(abs(dx), abs(dy)) <= 2 else 0.0
+
+    want = np.zeros_like(targets)
+    for (row, col), channel in (((25, 25), 0), ((15, 29), 8)):
+        for dy in range(-3, 4):
+            for dx in range(-3, 4):
+                want[row + dy, col + dx, channel] = expected(dy, dx)
+    np.testing.assert_allclose(targets, want, atol=1e-6)
+
+
+def test_heatmap_loss_is_minimal_for_the_targets(config):
+    """Confident peaks and confident background give ~0 loss; any noise gives more."""
+    rng = np.random.default_rng(6)
+    gt_boxes, gt_labels = _random_gt(rng, 2, MAX_GT, [4, 2])
+    targets, _ = losses.heatmap_targets(
+        jnp.asarray(gt_boxes), jnp.asarray(gt_labels), tuple(config.model.bev_hw), NUM_CLASSES
+    )
+    perfect = np.where(np.asarray(targets) >= 1.0, 12.0, -12.0).astype(np.float32)
+    loss_of = jax.jit(lambda logits: losses.heatmap_loss(logits, gt_boxes, gt_labels, config))
+    best = float(loss_of(perfect))
+    assert best < 1e-3
+    for scale in (0.3, 3.0):
+        noisy = perfect + scale * rng.normal(size=perfect.shape).astype(np.float32)
+        assert float(loss_of(noisy)) > best

@@ -287,18 +287,15 @@ def test_training_memory_does_not_grow_with_clip_length():
     for frames in (2, 6):
         clip = make_clip(np.random.default_rng(6), batch=1, frames=frames)
 
-        def loss(params, batch_stats, clip):
-            v = {"params": params, "batch_stats": batch_stats}
+        def loss(params, model_state, clip):
+            v = {"params": params, **model_state}
             outputs, _ = encode_clip(
                 v, clip, init_state(config, 1), config=config, rng=jax.random.key(0)
             )
             return jnp.mean(outputs["cls_logits"] ** 2)
 
-        compiled = (
-            jax.jit(jax.grad(loss))
-            .lower(abstract["params"], abstract["batch_stats"], clip)
-            .compile()
-        )
+        model_state = {k: v for k, v in abstract.items() if k != "params"}
+        compiled = jax.jit(jax.grad(loss)).lower(abstract["params"], model_state, clip).compile()
         planned.append(compiled.memory_analysis().temp_size_in_bytes)
     assert planned[1] <= 1.02 * planned[0], planned
 

@@ -5,6 +5,7 @@ upsampling and the FPN's top-down / extra-level wiring, against numpy references
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from bevjax.nn import backbone, neck
 
@@ -137,3 +138,21 @@ def test_fpn_matches_numpy_reference():
     assert len(outs) == 5
     for got, want in zip(outs, expected, strict=True):
         np.testing.assert_allclose(np.asarray(got)[0], want, rtol=1e-4, atol=1e-4)
+
+
+def test_small_cnn_strides_and_group_norm():
+    """Output stride = product of `strides`; GroupNorm after every conv (no statistics
+    to keep), so the features do not depend on the input's scale (bias-free convs) and
+    keep a healthy magnitude at initialisation."""
+    x = np.random.default_rng(1).normal(size=(2, 32, 48, 3)).astype(np.float32)
+    for strides, out_hw in (((), (2, 3)), ((2, 2, 2, 1), (4, 6)), ((2, 1, 1, 1), (16, 24))):
+        cnn = backbone.SmallCNN(widths=(8, 16, 16, 32), strides=strides)
+        variables = cnn.init(jax.random.key(0), x)
+        assert set(variables) == {"params"}
+        (out,) = cnn.apply(variables, x)
+        assert out.shape == (2, *out_hw, 32), (strides, out.shape)
+        (scaled,) = cnn.apply(variables, 7.0 * x)
+        np.testing.assert_allclose(np.asarray(scaled), np.asarray(out), rtol=1e-4, atol=1e-4)
+        assert 0.3 < float(jnp.std(out)) < 3.0
+    with pytest.raises(ValueError, match="strides"):
+        backbone.SmallCNN(widths=(8, 16), strides=(2, 3)).init(jax.random.key(0), x)

@@ -86,6 +86,28 @@ def test_checkpoint_evaluation_reproduces_the_final_eval(data_root, uninterrupte
         np.testing.assert_allclose(metrics[key], result["eval"][key], rtol=1e-6, err_msg=key)
 
 
+def test_blank_images_reach_the_model(data_root, uninterrupted):
+    """--blank_images: grey cameras, all else as loaded, and the detections change (the
+    smoke model reads its images)."""
+    from experiments import evaluate as evaluate_cli
+
+    frames = [{"images": np.arange(24, dtype=np.uint8).reshape(2, 2, 2, 3), "scene_id": 3}]
+    (blank,) = list(evaluate_cli.blank_images(frames))
+    assert blank["images"].dtype == np.uint8 and np.all(blank["images"] == 128)
+    assert blank["scene_id"] == 3 and frames[0]["images"][0, 0, 0, 1] == 1  # input untouched
+
+    workdir, _ = uninterrupted
+    config = smoke_config(data_root)
+    checkpoint = os.path.join(workdir, "checkpoints")
+    _, real = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val")
+    _, grey = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val", blank=True)
+    assert grey["blank_images"] and not real["blank_images"]
+    token = sorted(real["results"])[0]
+    scores = [d["detection_score"] for d in real["results"][token]]
+    grey_scores = [d["detection_score"] for d in grey["results"][token]]
+    assert not np.allclose(scores, grey_scores)
+
+
 class _Crash(Exception):
     pass
 

@@ -43,10 +43,10 @@ def ring_offset_bias(num_heads: int, num_groups: int, num_points: int) -> np.nda
     return grid.reshape(-1).astype(np.float32)
 
 
-def _ring_bias_init(num_heads: int, num_groups: int, num_points: int):
+def _ring_bias_init(num_heads: int, num_groups: int, num_points: int, scale: float = 1.0):
     def init(key, shape, dtype=jnp.float32):
         del key
-        bias = ring_offset_bias(num_heads, num_groups, num_points)
+        bias = scale * ring_offset_bias(num_heads, num_groups, num_points)
         if bias.shape != tuple(shape):
             raise ValueError(f"sampling_offsets bias: expected {shape}, built {bias.shape}")
         return jnp.asarray(bias, dtype)
@@ -58,13 +58,15 @@ def _dense(features: int, name: str, dtype, kernel_init=_xavier, bias_init=nn.in
     return nn.Dense(features, kernel_init=kernel_init, bias_init=bias_init, dtype=dtype, name=name)
 
 
-def _offset_dense(num_heads: int, num_groups: int, num_points: int, name: str, dtype):
+def _offset_dense(
+    num_heads: int, num_groups: int, num_points: int, name: str, dtype, scale: float = 1.0
+):
     return _dense(
         num_heads * num_groups * num_points * 2,
         name,
         dtype,
         kernel_init=nn.initializers.zeros,
-        bias_init=_ring_bias_init(num_heads, num_groups, num_points),
+        bias_init=_ring_bias_init(num_heads, num_groups, num_points, scale),
     )
 
 
@@ -245,6 +247,10 @@ class SpatialCrossAttention(nn.Module):
     mode: str = "local"
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
+    # Scale of the ring offset-bias init (1 = the reference: up to `num_points` feature
+    # pixels). Small feature maps (nano's 8x14) want less: at 1 the samples of one query
+    # spread over the whole image.
+    offset_init_scale: float = 1.0
 
     @nn.compact
     def __call__(
@@ -287,9 +293,9 @@ class SpatialCrossAttention(nn.Module):
                 points = self.num_points
                 if points % depth:
                     raise ValueError(f"num_points ({points}) must be a multiple of D ({depth})")
-                offsets = _offset_dense(heads, levels, points, "sampling_offsets", self.dtype)(
-                    query
-                )
+                offsets = _offset_dense(
+                    heads, levels, points, "sampling_offsets", self.dtype, self.offset_init_scale
+                )(query)
                 logits = _weight_dense(heads * levels * points, "attention_weights", self.dtype)(
                     query
                 )

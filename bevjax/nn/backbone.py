@@ -53,25 +53,39 @@ def _frozen_bn(name: str, dtype, scale_init=nn.initializers.ones):
     )
 
 
+def _group_norm(name: str, dtype, channels: int):
+    # Trainable normalisation for backbones trained from scratch (no statistics to freeze).
+    return nn.GroupNorm(num_groups=min(8, channels), epsilon=BN_EPS, dtype=dtype, name=name)
+
+
 class BasicBlock(nn.Module):
-    """ResNet-18/34 block: 3x3 (stride) -> BN -> ReLU -> 3x3 -> BN, + identity, ReLU."""
+    """ResNet-18/34 block: 3x3 (stride) -> BN -> ReLU -> 3x3 -> BN, + identity, ReLU.
+
+    `group_norm` swaps the frozen BatchNorms for GroupNorms (the from-scratch small CNN).
+    """
 
     planes: int
     stride: int = 1
     downsample: bool = False
+    group_norm: bool = False
     dtype: jnp.dtype = jnp.float32
     expansion = 1
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        def norm(name):
+            if self.group_norm:
+                return _group_norm(name.replace("bn", "gn"), self.dtype, self.planes)
+            return _frozen_bn(name, self.dtype)
+
         identity = x
         out = _conv(self.planes, 3, self.stride, "conv1", self.dtype)(x)
-        out = nn.relu(_frozen_bn("bn1", self.dtype)(out))
+        out = nn.relu(norm("bn1")(out))
         out = _conv(self.planes, 3, 1, "conv2", self.dtype)(out)
-        out = _frozen_bn("bn2", self.dtype)(out)
+        out = norm("bn2")(out)
         if self.downsample:
             identity = _conv(self.planes, 1, self.stride, "downsample_conv", self.dtype)(x)
-            identity = _frozen_bn("downsample_bn", self.dtype)(identity)
+            identity = norm("downsample_bn")(identity)
         return nn.relu(out + identity)
 
 
@@ -156,19 +170,35 @@ class ResNet(nn.Module):
 class SmallCNN(nn.Module):
     """A few strided BasicBlocks for tests and the CPU demo (nano preset).
 
-    images [B, H, W, 3] -> [[B, H/2^k, W/2^k, widths[-1]]] with k = len(widths) (one level).
+    images [B, H, W, 3] -> [[B, H/s, W/s, widths[-1]]] with s = prod(strides) (one level).
+    `strides` has one entry per width: the stem conv's, then each block's (1 or 2).
+    It trains from scratch, so it normalises with GroupNorm: frozen BatchNorm at its
+    initial statistics would be the identity, and with Kaiming fan-out weights the
+    features would shrink layer by layer (to std ~0.1 after the FPN), leaving the image
+    content a few per cent of the camera embedding they are added to in SCA.
     """
 
     widths: Sequence[int] = (16, 32, 64, 128)
+    strides: Sequence[int] = ()  # () : 2 everywhere (output stride 2^len(widths))
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, images: jax.Array) -> list[jax.Array]:
-        x = _conv(self.widths[0], 3, 2, "conv1", self.dtype)(images.astype(self.dtype))
-        x = nn.relu(_frozen_bn("bn1", self.dtype)(x))
-        for stage, width in enumerate(self.widths[1:]):
+        strides = tuple(self.strides) or (2,) * len(self.widths)
+        if len(strides) != len(self.widths) or any(s not in (1, 2) for s in strides):
+            raise ValueError(
+                f"SmallCNN: strides {strides} must be 1 or 2, one per width {tuple(self.widths)}"
+            )
+        x = _conv(self.widths[0], 3, strides[0], "conv1", self.dtype)(images.astype(self.dtype))
+        x = nn.relu(_group_norm("gn1", self.dtype, self.widths[0])(x))
+        for stage, (width, stride) in enumerate(zip(self.widths[1:], strides[1:], strict=True)):
             x = BasicBlock(
-                width, stride=2, downsample=True, dtype=self.dtype, name=f"layer{stage + 1}_0"
+                width,
+                stride=stride,
+                downsample=True,
+                group_norm=True,
+                dtype=self.dtype,
+                name=f"layer{stage + 1}_0",
             )(x)
         return [x]
 
@@ -180,11 +210,12 @@ def build_backbone(
     out_indices: Sequence[int] = (3,),
     dcn: bool = False,
     cnn_widths: Sequence[int] = (16, 32, 64, 128),
+    cnn_strides: Sequence[int] = (),
     dtype: jnp.dtype = jnp.float32,
 ) -> nn.Module:
     """'resnet18' | 'resnet50' | 'resnet101' | 'cnn' -> the backbone module."""
     if name == "cnn":
-        return SmallCNN(widths=tuple(cnn_widths), dtype=dtype)
+        return SmallCNN(widths=tuple(cnn_widths), strides=tuple(cnn_strides), dtype=dtype)
     if name.startswith("resnet") and name[6:].isdigit():
         dcn_stages = (False, False, dcn, dcn)
         return ResNet(

@@ -37,6 +37,7 @@ class EncoderLayer(nn.Module):
     offsets_from: str = "query_and_history"
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
+    sca_offset_init_scale: float = 1.0
 
     @nn.compact
     def __call__(
@@ -75,6 +76,7 @@ class EncoderLayer(nn.Module):
             self.sca_mode,
             self.dropout,
             self.dtype,
+            offset_init_scale=self.sca_offset_init_scale,
             name="spatial_cross_attn",
         )(x, features, spatial_shapes, views, deterministic)
         x = layer_norm("norm2", self.dtype)(x)
@@ -102,6 +104,7 @@ class BEVEncoder(nn.Module):
     image_hw: tuple[int, int] = (480, 800)
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
+    sca_offset_init_scale: float = 1.0
 
     @nn.compact
     def __call__(
@@ -185,6 +188,7 @@ class BEVEncoder(nn.Module):
                 self.offsets_from,
                 self.dropout,
                 self.dtype,
+                sca_offset_init_scale=self.sca_offset_init_scale,
                 name=f"layers_{layer}",
             )(
                 query,

@@ -155,6 +155,41 @@ class DetectionHead(nn.Module):
         return jnp.stack(all_logits), jnp.stack(all_codes)
 
 
+# Heatmap prior: sigmoid(bias) = 0.1 at initialisation (CenterPoint's -2.19).
+HEATMAP_BIAS_INIT = -2.19
+
+
+class BEVHeatmapHead(nn.Module):
+    """Auxiliary dense head (not in the paper): per-class object-centre logits on the BEV.
+
+    bev [B, H*W, C] (flat index = row * W + col) -> logits [B, H*W, num_classes] float32.
+    3x3 conv -> ReLU -> 1x1 conv, trained by `losses.heatmap_loss` (CenterPoint style).
+    It gives every BEV cell a target from the first step, where the DETR head's one-to-one
+    matching supervises only ~one query per object; it speeds up early training of small
+    models (the nano demo) and is off in the paper presets.
+    """
+
+    num_classes: int = 10
+    embed_dims: int = 256
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, bev: jax.Array, bev_hw: tuple[int, int]) -> jax.Array:
+        batch, cells, channels = bev.shape
+        height, width = bev_hw
+        if cells != height * width:
+            raise ValueError(
+                f"bev: expected {height}x{width} = {height * width} cells, got {cells}"
+            )
+        x = bev.reshape(batch, height, width, channels).astype(self.dtype)
+        x = nn.relu(nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name="conv")(x))
+        bias_init = nn.initializers.constant(HEATMAP_BIAS_INIT)
+        x = nn.Conv(self.num_classes, (1, 1), bias_init=bias_init, dtype=self.dtype, name="logits")(
+            x
+        )
+        return x.reshape(batch, cells, self.num_classes).astype(jnp.float32)
+
+
 def decode_detections(
     cls_logits: jax.Array,
     box_code: jax.Array,

@@ -69,9 +69,19 @@ def get_config(arg: str = "nano") -> ml_collections.ConfigDict:
     d.root = "data/synthetic_nano"
 
     # -- model: nano with 100 object queries (a synthetic frame has ~20 GT boxes)
-    config.model.temporal = preset != "nano_static"
-    config.model.num_queries = 100
-    config.model.max_detections = 100
+    m = config.model
+    m.temporal = preset != "nano_static"
+    m.num_queries = 100
+    m.max_detections = 100
+    # What makes nano learn in minutes on a CPU (measured, static nano, 800 steps; see
+    # the README): features at stride 8 instead of 16 (16x28 per camera: depth along a
+    # camera ray is read from where a pillar's anchors land, which needs rows), the dense
+    # auxiliary BEV centre heatmap (every cell supervised from step one), and SCA offsets
+    # initialised at a quarter of the reference ring (on a 16x28 map the reference's
+    # up-to-8-pixel ring spreads one query's samples over much of the image).
+    m.cnn_strides = (2, 2, 2, 1)
+    m.heatmap_head = True
+    m.sca_offset_init_scale = 0.25
 
     # -- train: short CPU runs want a short warm-up and a higher rate than the paper's;
     # nano's small CNN starts from scratch (no ImageNet weights), so its backbone
