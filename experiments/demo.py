@@ -1,17 +1,20 @@
 r"""`make demo`: BEVFormer nano learns the synthetic world on a CPU, end to end.
 
-  python -m experiments.demo [--demo_steps=N] [--demo_fresh]
+  python -m experiments.demo [--demo_steps=N] [--demo_static] [--demo_fresh]
 
 1. Generates the synthetic dataset (10 scenes x 30 keyframes x 6 cameras, 224x126) into
    data/synthetic_nano, or reuses it.
 2. Scores the untrained nano model on the held-out scenes (the baseline NDS).
-3. Trains nano (temporal, clips of 2 frames) for `--demo_steps` steps, then evaluates.
-4. Trains the static variant (BEVFormer-S: `model.temporal=False`, single frames) for
-   the same number of steps, then evaluates: the mAVE comparison of the paper.
-5. Writes runs/demo/: summary.json / summary.md (the numbers), metrics of both runs
-   (temporal/, static/: metrics.jsonl, eval_*.json, results_*.json, checkpoints),
-   detections.png (a held-out frame: six cameras and the BEV, detections vs GT) and
-   detections.mcap (the detections of a held-out scene over its camera streams).
+3. Trains nano (temporal, clips of 2 frames) for `--demo_steps` steps (about 7.5 minutes
+   on 2 cores), then evaluates it, and once more with every camera blanked to grey: the
+   check that the score comes from the images.
+4. With --demo_static, also trains the static variant (BEVFormer-S:
+   `model.temporal=False`, single frames) for the same number of steps (about 6 more
+   minutes), then evaluates it: the paper's temporal vs static mAVE comparison.
+5. Writes runs/demo/: summary.json / summary.md (the numbers), the runs (temporal/ and
+   static/: metrics.jsonl, eval_*.json, results_*.json, checkpoints), detections.png (a
+   held-out frame: six cameras and the BEV, detections vs GT) and detections.mcap (the
+   detections of a held-out scene over its camera streams).
 
 A rerun reuses the finished checkpoints (only the evaluations run again); --demo_fresh
 starts over.
@@ -36,10 +39,12 @@ from experiments import train as train_script
 from experiments.configs import synthetic
 from scripts.predict_mcap import predict_mcap
 
-_STEPS = flags.DEFINE_integer("demo_steps", 800, "Training steps of each of the two models.")
+_STEPS = flags.DEFINE_integer("demo_steps", 1200, "Training steps of each model.")
 _WORKDIR = flags.DEFINE_string("demo_workdir", "runs/demo", "Output directory.")
 _FRESH = flags.DEFINE_bool("demo_fresh", False, "Delete earlier demo runs first.")
-_STATIC = flags.DEFINE_bool("demo_static", True, "Also train the static model (mAVE).")
+_STATIC = flags.DEFINE_bool(
+    "demo_static", False, "Also train the static model (temporal vs static mAVE)."
+)
 
 SUMMARY_KEYS = ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
 
@@ -121,16 +126,22 @@ def main(argv):
     print(f"[3/5] training nano (temporal) for {_STEPS.value} steps", flush=True)
     result = train_script.train_and_evaluate(temporal, os.path.join(workdir, "temporal"))
     rows["nano (temporal)"] = result["eval"]
+    variables, _ = train_script.load_variables(
+        temporal, os.path.join(workdir, "temporal", "checkpoints")
+    )
+    blanked, _, _ = train_script.evaluate_detections(
+        temporal, variables, train_script.blank_images(train_script.eval_frames(temporal))
+    )
+    rows["nano (temporal), cameras blanked"] = train_script.summary(blanked)
 
     if _STATIC.value:
         print(f"[4/5] training nano-static (temporal=False) for {_STEPS.value} steps", flush=True)
         result = train_script.train_and_evaluate(static, os.path.join(workdir, "static"))
         rows["nano-static (temporal=False)"] = result["eval"]
+    else:
+        print("[4/5] (static model skipped: --demo_static trains it)", flush=True)
 
     print("[5/5] pictures and MCAP of the held-out detections", flush=True)
-    variables, _ = train_script.load_variables(
-        temporal, os.path.join(workdir, "temporal", "checkpoints")
-    )
     _figure(temporal, variables, os.path.join(workdir, "detections.png"))
     names = _mcap_scene_names(temporal)
     val_scene = sorted(splits.split_scene_names(temporal.data.root, "mcap", "val", names))[0]
@@ -156,7 +167,8 @@ def main(argv):
         f.write(markdown)
     print()
     print(markdown)
-    print(f"wrote {workdir}/: summary.md, detections.png, detections.mcap, temporal/, static/")
+    runs = "temporal/, static/" if _STATIC.value else "temporal/"
+    print(f"wrote {workdir}/: summary.md, detections.png, detections.mcap, {runs}")
 
 
 def _mcap_scene_names(config) -> list[str]:

@@ -26,7 +26,6 @@ import os
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-import numpy as np
 from absl import app, flags
 
 from bevjax.eval import detection as det
@@ -138,18 +137,10 @@ def evaluate_result_file(
     return metrics, extra
 
 
-def blank_images(frames: Iterable[Mapping[str, Any]], value: int = 128):
-    """The same frames with every camera image set to `value` (everything else kept)."""
-    for frame in frames:
-        frame = dict(frame)
-        frame["images"] = np.full_like(np.asarray(frame["images"]), value)
-        yield frame
-
-
 def evaluate_checkpoint(checkpoint: str, config, split: str | None, blank: bool = False):
     """Stream the held-out frames of `config.data` through the checkpoint's model (the
     history state carried frame to frame) and score them like `evaluate_result_file`;
-    `blank` feeds grey images instead (see `blank_images`).
+    `blank` feeds grey images instead (`experiments.train.blank_images`).
 
     Returns (metrics, extra) where extra holds the restored step and the detections in
     the result format (written as results.json next to the metrics).
@@ -157,7 +148,7 @@ def evaluate_checkpoint(checkpoint: str, config, split: str | None, blank: bool 
     variables, step = train_script.load_variables(config, checkpoint)
     frames = train_script.eval_frames(config, split or "val")
     if blank:
-        frames = blank_images(frames)
+        frames = train_script.blank_images(frames)
     metrics, results, _ = train_script.evaluate_detections(config, variables, frames)
     return metrics, {"checkpoint_step": step, "results": results, "blank_images": blank}
 

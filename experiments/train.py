@@ -73,6 +73,15 @@ def eval_frames(config: ml_collections.ConfigDict, split: str = "val") -> Iterat
             yield batch
 
 
+def blank_images(frames: Iterable[Mapping[str, Any]], value: int = 128) -> Iterator[dict]:
+    """The same frames with every camera image set to `value` (everything else kept): does
+    a model read its cameras, or has it only learned where objects usually are?"""
+    for frame in frames:
+        frame = dict(frame)
+        frame["images"] = np.full_like(np.asarray(frame["images"]), value)
+        yield frame
+
+
 # ------------------------------------------------------------------------------ evals
 def evaluate_detections(
     config: ml_collections.ConfigDict,

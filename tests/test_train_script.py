@@ -92,7 +92,7 @@ def test_blank_images_reach_the_model(data_root, uninterrupted):
     from experiments import evaluate as evaluate_cli
 
     frames = [{"images": np.arange(24, dtype=np.uint8).reshape(2, 2, 2, 3), "scene_id": 3}]
-    (blank,) = list(evaluate_cli.blank_images(frames))
+    (blank,) = list(train_script.blank_images(frames))
     assert blank["images"].dtype == np.uint8 and np.all(blank["images"] == 128)
     assert blank["scene_id"] == 3 and frames[0]["images"][0, 0, 0, 1] == 1  # input untouched
 

@@ -89,6 +89,11 @@ def get_config(arg: str = "nano") -> ml_collections.ConfigDict:
     t = config.train
     t.batch_size = 1
     t.clip_length = 2  # one history frame: enough for velocity, cheaper than 3
+    # The history frame is the previous keyframe (0.5 s), as at evaluation. SPEC 5 draws it
+    # from the previous 4, which with one history frame makes the time gap 0.5-2 s at
+    # random: the displacement the model sees no longer fixes the velocity (car AVE 5.2 vs
+    # 3.4 m/s with window 1, temporal nano at 800 steps, one run each).
+    d.clip_window = 1
     t.steps = 1000
     t.learning_rate = 1e-3
     t.backbone_lr_multiplier = 1.0
