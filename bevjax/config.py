@@ -59,6 +59,8 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # Auxiliary BEV centre-heatmap head (CenterPoint-style, not in the paper): dense
     # supervision of the encoder that speeds up early training; nano turns it on.
     m.heatmap_head = False
+    # ... with a velocity branch (L1 at each GT centre cell): the BEV must carry motion.
+    m.heatmap_velocity = False
     # SCA offset-bias init scale (1: the reference ring of up to 8 feature pixels).
     m.sca_offset_init_scale = 1.0
     m.dtype = "float32"  # compute dtype: 'float32' | 'bfloat16' (params stay float32)
@@ -161,6 +163,7 @@ def _train_config(preset: str) -> ml_collections.ConfigDict:
     t.loss.match_cls_weight = 2.0
     t.loss.match_box_weight = 0.25
     t.loss.heatmap_weight = 1.0  # used only with config.model.heatmap_head
+    t.loss.heatmap_velocity_weight = 1.0  # used only with config.model.heatmap_velocity
     return t
 
 

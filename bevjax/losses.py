@@ -275,6 +275,23 @@ def gaussian_radius(length: jax.Array, width: jax.Array, min_overlap: float = 0.
     return jnp.minimum(jnp.minimum(r1, r2), r3)
 
 
+def _centre_cells(
+    gt_boxes: jax.Array, gt_labels: jax.Array, bev_hw: tuple[int, int], pc_range
+) -> tuple[jax.Array, jax.Array, jax.Array, tuple[float, float]]:
+    """The BEV cell holding each GT centre: gt_boxes [B, M, 9], gt_labels [B, M] ->
+    (col [B, M], row [B, M] float32, present [B, M] bool: a real box with a finite
+    centre and size whose centre is on the grid, (cell_x, cell_y) metres)."""
+    height, width = bev_hw
+    x0, y0, _, x1, y1, _ = (float(v) for v in pc_range)
+    cell_x, cell_y = (x1 - x0) / width, (y1 - y0) / height
+    boxes = gt_boxes.astype(jnp.float32)
+    col = jnp.floor((boxes[..., 0] - x0) / cell_x)
+    row = jnp.floor((boxes[..., 1] - y0) / cell_y)
+    on_grid = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    present = (gt_labels >= 0) & on_grid & jnp.all(jnp.isfinite(boxes[..., :6]), -1)
+    return col, row, present, (cell_x, cell_y)
+
+
 def heatmap_targets(
     gt_boxes: jax.Array,
     gt_labels: jax.Array,
@@ -293,13 +310,8 @@ def heatmap_targets(
     r = max(min_radius, floor(gaussian_radius(l, w))); overlaps keep the maximum.
     """
     height, width = bev_hw
-    x0, y0, _, x1, y1, _ = (float(v) for v in pc_range)
-    cell_x, cell_y = (x1 - x0) / width, (y1 - y0) / height
     boxes = gt_boxes.astype(jnp.float32)
-    col = jnp.floor((boxes[..., 0] - x0) / cell_x)  # [B, M]
-    row = jnp.floor((boxes[..., 1] - y0) / cell_y)
-    on_grid = (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    present = (gt_labels >= 0) & on_grid & jnp.all(jnp.isfinite(boxes[..., :6]), -1)
+    col, row, present, (cell_x, cell_y) = _centre_cells(boxes, gt_labels, bev_hw, pc_range)
     size_w, size_l = boxes[..., 3] / cell_x, boxes[..., 4] / cell_y
     radius = jnp.maximum(float(min_radius), jnp.floor(gaussian_radius(size_l, size_w, min_overlap)))
     radius = jnp.where(present, radius, 0.0)
@@ -347,3 +359,34 @@ def heatmap_loss(
     neg = -log_not_p * prob**2 * (1.0 - targets) ** 4
     total = jnp.where(peak, pos, neg).sum()
     return config.train.loss.heatmap_weight * total / jnp.maximum(num_peaks, 1.0)
+
+
+def heatmap_velocity_loss(
+    velocity: jax.Array,
+    gt_boxes: jax.Array,
+    gt_labels: jax.Array,
+    config: ml_collections.ConfigDict,
+    *,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """L1 of the dense velocity at each GT centre's cell (CenterPoint's regression at the
+    heatmap peaks), normalised by the number of such boxes in the global batch.
+
+    velocity [B, H*W, 2] from `BEVHeatmapHead`; gt_boxes [B, M, 9] (vx, vy in the BEV
+    frame, NaN where unknown: those boxes are left out); gt_labels [B, M].
+    Returns config.train.loss.heatmap_velocity_weight x the loss (this device's share
+    under pmap: psum it over `axis_name`).
+    """
+    m = config.model
+    width = int(m.bev_hw[1])
+    col, row, present, _ = _centre_cells(gt_boxes, gt_labels, tuple(m.bev_hw), m.pc_range)
+    target = gt_boxes[..., 7:9].astype(jnp.float32)
+    counted = present & jnp.all(jnp.isfinite(target), -1)  # [B, M]
+    cell = jnp.where(counted, row * width + col, 0).astype(jnp.int32)
+    predicted = jnp.take_along_axis(velocity.astype(jnp.float32), cell[..., None], axis=1)
+    error = jnp.abs(predicted - jnp.where(counted[..., None], target, 0.0)).sum(-1)
+    count = counted.sum().astype(jnp.float32)
+    if axis_name is not None:
+        count = lax.psum(count, axis_name)
+    total = jnp.where(counted, error, 0.0).sum()
+    return config.train.loss.heatmap_velocity_weight * total / jnp.maximum(count, 1.0)

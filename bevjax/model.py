@@ -83,6 +83,7 @@ class BEVFormer(nn.Module):
     pc_range: tuple[float, ...] = geometry.PC_RANGE
     dropout: float = 0.1
     heatmap_head: bool = False  # auxiliary BEV centre heatmap (training aid, not in the paper)
+    heatmap_velocity: bool = False  # ... and a velocity per centre cell
     sca_offset_init_scale: float = 1.0
     dtype: Any = jnp.float32
 
@@ -130,7 +131,9 @@ class BEVFormer(nn.Module):
             dtype=self.dtype,
         )
         if self.heatmap_head:
-            self.heatmap = BEVHeatmapHead(self.num_classes, self.embed_dims, self.dtype)
+            self.heatmap = BEVHeatmapHead(
+                self.num_classes, self.embed_dims, self.heatmap_velocity, self.dtype
+            )
 
     def image_features(self, images: jax.Array) -> list[jax.Array]:
         """images [B, N, H, W, 3] uint8 RGB -> levels [B, N, h_l, w_l, C]."""
@@ -171,7 +174,8 @@ class BEVFormer(nn.Module):
 
         Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
         'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32), and with
-        `heatmap_head` 'bev_heatmap' [B, H*W, classes] logits.
+        `heatmap_head` 'bev_heatmap' [B, H*W, classes] logits (+ 'bev_velocity' [B, H*W, 2]
+        with `heatmap_velocity`).
         """
         deterministic = not train
         features = self.image_features(images)
@@ -184,7 +188,10 @@ class BEVFormer(nn.Module):
             outputs["cls_logits"] = cls_logits
             outputs["box_code"] = box_code
             if self.heatmap_head:
-                outputs["bev_heatmap"] = self.heatmap(bev, tuple(self.bev_hw))
+                dense = self.heatmap(bev, tuple(self.bev_hw))
+                outputs["bev_heatmap"] = dense["logits"]
+                if "velocity" in dense:
+                    outputs["bev_velocity"] = dense["velocity"]
         return outputs
 
 
@@ -224,6 +231,7 @@ def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
         pc_range=tuple(m.pc_range),
         dropout=float(m.dropout),
         heatmap_head=bool(m.get("heatmap_head", False)),
+        heatmap_velocity=bool(m.get("heatmap_velocity", False)),
         sca_offset_init_scale=float(m.get("sca_offset_init_scale", 1.0)),
         dtype=_DTYPES[m.dtype],
     )

@@ -301,6 +301,15 @@ def train_step(
                 axis_name=axis_name,
             )
             loss = loss + aux["loss_heatmap"]
+        if "bev_velocity" in outputs:  # config.model.heatmap_velocity
+            aux["loss_heatmap_velocity"] = losses.heatmap_velocity_loss(
+                outputs["bev_velocity"],
+                batch["gt_boxes"][:, -1],
+                batch["gt_labels"][:, -1],
+                config,
+                axis_name=axis_name,
+            )
+            loss = loss + aux["loss_heatmap_velocity"]
         return loss, aux
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -308,8 +317,9 @@ def train_step(
         loss, grads = lax.psum((loss, grads), axis_name)
         aux = dict(aux, loss_cls=lax.psum(aux["loss_cls"], axis_name))
         aux = dict(aux, loss_box=lax.psum(aux["loss_box"], axis_name))
-        if "loss_heatmap" in aux:
-            aux = dict(aux, loss_heatmap=lax.psum(aux["loss_heatmap"], axis_name))
+        for key in ("loss_heatmap", "loss_heatmap_velocity"):
+            if key in aux:
+                aux = dict(aux, **{key: lax.psum(aux[key], axis_name)})
 
     finite = jnp.isfinite(loss) & _all_finite(grads)
     updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
@@ -337,8 +347,9 @@ def train_step(
         "finite": finite,
         "nonfinite_in_a_row": new_state.nonfinite_in_a_row,
     }
-    if "loss_heatmap" in aux:
-        metrics["loss_heatmap"] = aux["loss_heatmap"]
+    for key in ("loss_heatmap", "loss_heatmap_velocity"):
+        if key in aux:
+            metrics[key] = aux[key]
     if with_grads:
         metrics["grads"] = grads
     return new_state, metrics

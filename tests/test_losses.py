@@ -300,3 +300,25 @@ def test_heatmap_loss_is_minimal_for_the_targets(config):
     for scale in (0.3, 3.0):
         noisy = perfect + scale * rng.normal(size=perfect.shape).astype(np.float32)
         assert float(loss_of(noisy)) > best
+
+
+def test_heatmap_velocity_loss_hand_computed(config):
+    """L1 at the cells holding the centres, averaged over the boxes that count: padding,
+    off-grid centres and unknown (NaN) velocities are left out."""
+    bev_h, bev_w = config.model.bev_hw
+    cell = 102.4 / bev_w
+    velocity = np.zeros((1, bev_h * bev_w, 2), np.float32)
+    velocity[0, 25 * bev_w + 25] = (3.0, -1.0)  # under box 0
+    velocity[0, 15 * bev_w + 29] = (0.5, 0.5)  # under box 1
+    boxes = np.zeros((1, 5, 9), np.float32)
+    boxes[0, :, 3:6] = (2.0, 4.0, 1.5)
+    boxes[0, 0, :2], boxes[0, 0, 7:9] = (0.5 * cell, 0.5 * cell), (1.0, 1.0)  # |2| + |-2|
+    boxes[0, 1, :2], boxes[0, 1, 7:9] = (4.5 * cell, -9.5 * cell), (0.0, 0.0)  # 0.5 + 0.5
+    boxes[0, 2, :2], boxes[0, 2, 7:9] = (2.0, 2.0), (np.nan, np.nan)  # unknown velocity
+    boxes[0, 3, :2], boxes[0, 3, 7:9] = (60.0, 0.0), (5.0, 5.0)  # off the grid
+    labels = np.array([[0, 8, 0, 0, -1]], np.int32)  # the last one is padding
+    loss = losses.heatmap_velocity_loss(
+        jnp.asarray(velocity), jnp.asarray(boxes), jnp.asarray(labels), config
+    )
+    weight = config.train.loss.heatmap_velocity_weight
+    np.testing.assert_allclose(float(loss), weight * (4.0 + 1.0) / 2, rtol=1e-6)

@@ -27,7 +27,8 @@ def tiny_nano_config():
     m.num_queries = 12
     m.sca_capacity = 0
     m.dropout = 0.0
-    m.heatmap_head = True  # its loss is normalised over the global batch too
+    m.heatmap_head = True  # its losses are normalised over the global batch too
+    m.heatmap_velocity = True
     config.train.batch_size = BATCH
     config.train.warmup_steps = 2
     config.train.steps = 10

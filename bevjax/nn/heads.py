@@ -160,21 +160,26 @@ HEATMAP_BIAS_INIT = -2.19
 
 
 class BEVHeatmapHead(nn.Module):
-    """Auxiliary dense head (not in the paper): per-class object-centre logits on the BEV.
+    """Auxiliary dense head (not in the paper): per-class object-centre logits on the BEV,
+    and optionally each centre cell's velocity.
 
-    bev [B, H*W, C] (flat index = row * W + col) -> logits [B, H*W, num_classes] float32.
-    3x3 conv -> ReLU -> 1x1 conv, trained by `losses.heatmap_loss` (CenterPoint style).
-    It gives every BEV cell a target from the first step, where the DETR head's one-to-one
-    matching supervises only ~one query per object; it speeds up early training of small
-    models (the nano demo) and is off in the paper presets.
+    bev [B, H*W, C] (flat index = row * W + col) -> {'logits': [B, H*W, num_classes],
+    'velocity': [B, H*W, 2] (m/s, BEV frame; with `velocity`)}, float32. Each output is
+    its own 3x3 conv -> ReLU -> 1x1 conv branch (CenterPoint's separate heads), trained by
+    `losses.heatmap_loss` and `losses.heatmap_velocity_loss`. It gives every BEV cell a
+    target from the first step, where the DETR head's one-to-one matching supervises only
+    ~one query per object; it speeds up early training of small models (the nano demo)
+    and is off in the paper presets. The velocity branch makes the BEV itself carry
+    motion, which only the history can show.
     """
 
     num_classes: int = 10
     embed_dims: int = 256
+    velocity: bool = False
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, bev: jax.Array, bev_hw: tuple[int, int]) -> jax.Array:
+    def __call__(self, bev: jax.Array, bev_hw: tuple[int, int]) -> dict[str, jax.Array]:
         batch, cells, channels = bev.shape
         height, width = bev_hw
         if cells != height * width:
@@ -182,12 +187,23 @@ class BEVHeatmapHead(nn.Module):
                 f"bev: expected {height}x{width} = {height * width} cells, got {cells}"
             )
         x = bev.reshape(batch, height, width, channels).astype(self.dtype)
-        x = nn.relu(nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name="conv")(x))
-        bias_init = nn.initializers.constant(HEATMAP_BIAS_INIT)
-        x = nn.Conv(self.num_classes, (1, 1), bias_init=bias_init, dtype=self.dtype, name="logits")(
-            x
-        )
-        return x.reshape(batch, cells, self.num_classes).astype(jnp.float32)
+
+        def branch(name: str, conv: str, out: int, bias_init=nn.initializers.zeros) -> jax.Array:
+            y = nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name=conv)
+            y = nn.Conv(out, (1, 1), bias_init=bias_init, dtype=self.dtype, name=name)(
+                nn.relu(y(x))
+            )
+            return y.reshape(batch, cells, out).astype(jnp.float32)
+
+        outputs = {
+            # (parameter names 'conv' / 'logits' as before the velocity branch existed)
+            "logits": branch(
+                "logits", "conv", self.num_classes, nn.initializers.constant(HEATMAP_BIAS_INIT)
+            )
+        }
+        if self.velocity:
+            outputs["velocity"] = branch("velocity", "velocity_conv", 2)
+        return outputs
 
 
 def decode_detections(
