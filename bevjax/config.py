@@ -16,7 +16,7 @@ PRESETS = ("nano", "tiny", "small", "base")
 def _model_config(preset: str) -> ml_collections.ConfigDict:
     """Architecture, ablation switches and state rules (SPEC 1-3). nano is a CPU-sized
     model (small CNN, 50x50 BEV, 2 + 2 layers, 6 x 128x224 images); tiny/small/base are
-    the reference configurations (DCNv2 of small/base not built yet)."""
+    the reference configurations."""
     m = ml_collections.ConfigDict()
     m.preset = preset
     m.num_cams = 6
@@ -29,7 +29,7 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.backbone = {"nano": "cnn", "tiny": "resnet50"}.get(preset, "resnet101")
     m.backbone_style = "pytorch" if preset in ("nano", "tiny") else "caffe"
     m.backbone_out_indices = (1, 2, 3) if preset == "base" else (3,)  # 3 = C5
-    m.backbone_dcn = False  # DCNv2 in stages 3-4 (small/base in SPEC 1): not built yet
+    m.backbone_dcn = preset in ("small", "base")  # DCNv2 in stages 3-4 (SPEC 1)
     m.cnn_widths = (16, 32, 64, 128)  # SmallCNN stages
     m.cnn_strides = ()  # SmallCNN stride per stage (output stride = product); () = all 2
     m.fpn_levels = 4 if preset == "base" else 1

@@ -45,10 +45,14 @@ def test_tiny_and_base_parameter_counts():
     tiny = param_count(abstract_variables("tiny")["params"])
     base = param_count(abstract_variables("base")["params"])
     assert abs(tiny - 33.52e6) <= 0.005 * 33.52e6, tiny
-    assert abs(base - 67.2e6) <= 0.01 * 67.2e6, base  # 69.03 M less DCNv2 offsets
+    assert abs(base - 69.03e6) <= 0.005 * 69.03e6, base
     # The backbones alone are torchvision's ResNet-50 / ResNet-101 without the classifier.
     assert param_count(abstract_variables("tiny")["params"]["image_backbone"]) == 23_508_032
-    assert param_count(abstract_variables("base")["params"]["image_backbone"]) == 42_500_160
+    # ... and base's DCNv2 offset convs: (C_in * 9 * 27 + 27) for 23 + 3 blocks of planes
+    # 256 / 512 in stages 3-4.
+    dcn_offsets = 23 * (256 * 9 * 27 + 27) + 3 * (512 * 9 * 27 + 27)
+    base_backbone = abstract_variables("base")["params"]["image_backbone"]
+    assert param_count(base_backbone) == 42_500_160 + dcn_offsets
     # Frozen BatchNorm statistics are not parameters.
     assert "batch_stats" in abstract_variables("tiny")
 

@@ -156,3 +156,82 @@ def test_small_cnn_strides_and_group_norm():
         assert 0.3 < float(jnp.std(out)) < 3.0
     with pytest.raises(ValueError, match="strides"):
         backbone.SmallCNN(widths=(8, 16), strides=(2, 3)).init(jax.random.key(0), x)
+
+
+def modulated_deform_conv_np(x, offset_params, kernel, stride):
+    """mmcv ModulatedDeformConv2dPack (one deformable group, no bias), written out per output
+    pixel and tap: x [H, W, C]; offset_params (kernel [3, 3, C, 27], bias [27]); kernel
+    [3, 3, C, O]. Bilinear reads with zero outside, as mmcv's dmcn_im2col_bilinear."""
+    height, width, _ = x.shape
+    raw = conv_np(x, offset_params[0], offset_params[1], stride, 1)  # [Ho, Wo, 27]
+    out = np.zeros(raw.shape[:2] + (kernel.shape[3],))
+
+    def pixel(r, c):
+        return x[r, c] if 0 <= r < height and 0 <= c < width else np.zeros(x.shape[2])
+
+    for ho in range(raw.shape[0]):
+        for wo in range(raw.shape[1]):
+            for i in range(3):
+                for j in range(3):
+                    t = 3 * i + j
+                    offsets = np.concatenate([raw[ho, wo, :9], raw[ho, wo, 9:18]])
+                    dy, dx = offsets[2 * t], offsets[2 * t + 1]
+                    mask = 1.0 / (1.0 + np.exp(-raw[ho, wo, 18 + t]))
+                    y, xx = ho * stride - 1 + i + dy, wo * stride - 1 + j + dx
+                    y0, x0 = int(np.floor(y)), int(np.floor(xx))
+                    fy, fx = y - y0, xx - x0
+                    sample = (
+                        (1 - fy) * (1 - fx) * pixel(y0, x0)
+                        + (1 - fy) * fx * pixel(y0, x0 + 1)
+                        + fy * (1 - fx) * pixel(y0 + 1, x0)
+                        + fy * fx * pixel(y0 + 1, x0 + 1)
+                    )
+                    out[ho, wo] += mask * sample @ kernel[i, j]
+    return out
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_dcnv2_matches_a_per_pixel_reference(stride):
+    """Random offsets of a few pixels (some taps land outside the map) and masks."""
+    r = np.random.default_rng(3)
+    x = r.normal(size=(2, 7, 6, 3)).astype(np.float32)
+    dcn = backbone.ModulatedDeformConv(4, stride=stride)
+    variables = dcn.init(jax.random.key(0), x)
+    params = jax.tree.map(np.asarray, variables["params"])
+    params["conv_offset"]["kernel"] = r.normal(size=(3, 3, 3, 27)).astype(np.float32) * 0.5
+    params["conv_offset"]["bias"] = r.normal(size=27).astype(np.float32)
+    out = np.asarray(dcn.apply({"params": params}, x))
+    assert out.shape == (2, (7 - 1) // stride + 1, (6 - 1) // stride + 1, 4)
+    offset_params = (params["conv_offset"]["kernel"], params["conv_offset"]["bias"])
+    for b in range(2):
+        expected = modulated_deform_conv_np(
+            x[b].astype(np.float64),
+            [p.astype(np.float64) for p in offset_params],
+            params["kernel"].astype(np.float64),
+            stride,
+        )
+        np.testing.assert_allclose(out[b], expected, rtol=1e-4, atol=1e-4)
+
+
+def test_dcnv2_at_init_is_half_the_regular_conv_and_has_gradients():
+    """Zero-initialised offsets and mask logits: every tap reads its grid pixel at mask 0.5;
+    and the loss reaches the offset conv (the sampling locations are differentiable)."""
+    r = np.random.default_rng(4)
+    x = r.normal(size=(1, 6, 5, 3)).astype(np.float32)
+    dcn = backbone.ModulatedDeformConv(2)
+    variables = dcn.init(jax.random.key(1), x)
+    kernel = np.asarray(variables["params"]["kernel"], np.float64)
+    out = np.asarray(dcn.apply(variables, x))[0]
+    np.testing.assert_allclose(out, 0.5 * conv_np(x[0], kernel, None, 1, 1), rtol=1e-5, atol=1e-5)
+    grads = jax.grad(lambda p: jnp.sum(dcn.apply({"params": p}, x) ** 2))(variables["params"])
+    assert float(jnp.abs(grads["conv_offset"]["kernel"]).max()) > 0.0
+
+
+def test_dcn_bottleneck_keeps_mmcv_parameter_names():
+    block = backbone.Bottleneck(4, stride=2, downsample=True, style="pytorch", dcn=True)
+    x = jnp.zeros((1, 8, 8, 16))
+    variables = block.init(jax.random.key(0), x)
+    conv2 = variables["params"]["conv2"]
+    assert set(conv2) == {"kernel", "conv_offset"}
+    assert conv2["conv_offset"]["kernel"].shape == (3, 3, 4, 27)
+    assert block.apply(variables, x).shape == (1, 4, 4, 16)

@@ -11,8 +11,9 @@ on the 3x3.
 Feature maps are NHWC: images [B, H, W, 3] -> features [B, H/s, W/s, C] for the stages named
 by `out_indices` (0-based: 0 = C2 at stride 4, ..., 3 = C5 at stride 32).
 
-DCNv2 in stages 3-4 (small/base) is not built yet: its place is `Bottleneck.conv2`, which
-would read the same bilinear sampler as the attention (`bevjax.ops.bilinear_sample`).
+DCNv2 (small/base, stages 3-4) replaces `Bottleneck.conv2` with `ModulatedDeformConv`, which
+samples through the same deformable-attention primitive as the encoder
+(`bevjax.ops.multi_scale_deformable_attention`): no custom kernel, so it runs on TPU.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from bevjax.ops import multi_scale_deformable_attention
 
 BN_EPS = 1e-5
 
@@ -56,6 +59,70 @@ def _frozen_bn(name: str, dtype, scale_init=nn.initializers.ones):
 def _group_norm(name: str, dtype, channels: int):
     # Trainable normalisation for backbones trained from scratch (no statistics to freeze).
     return nn.GroupNorm(num_groups=min(8, channels), epsilon=BN_EPS, dtype=dtype, name=name)
+
+
+class ModulatedDeformConv(nn.Module):
+    """DCNv2: a modulated deformable k x k conv with one deformable group and no bias, as
+    mmcv's `ModulatedDeformConv2dPack` (the reference backbone's DCNv2).
+
+    x [B, H, W, C] -> [B, H_out, W_out, features], H_out = (H + 2 * (k // 2) - k) // stride + 1.
+
+    A k x k conv `conv_offset` (initialised to zero, with bias) predicts for every output
+    pixel and kernel tap t = i * k + j an offset (dy, dx) in input pixels and a mask logit.
+    In its 3 k^2 output channels, [0, k^2) and [k^2, 2 k^2) concatenated are the offsets read
+    as (dy, dx) pairs per tap and [2 k^2, 3 k^2) the mask logits (mmcv's layout, so its
+    checkpoints map on). Tap t reads the input bilinearly at (y_out * stride - pad + i + dy,
+    x_out * stride - pad + j + dx) (zero outside the map), scaled by sigmoid(mask); the taps
+    are contracted with `kernel` [k, k, C, features] as in a regular conv. At initialisation
+    (zero offsets, mask 0.5) it is half the regular conv.
+
+    Every (output pixel, tap) is one point of the deformable-attention op with one head, one
+    level and the mask as its attention weight, so the sampling, its bounded memory and its
+    scatter-add gradient are the encoder's. Offsets and sampling stay float32.
+    """
+
+    features: int
+    kernel_size: int = 3
+    stride: int = 1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        batch, height, width, channels = x.shape
+        k, stride = self.kernel_size, self.stride
+        taps, pad = k * k, k // 2
+        raw = nn.Conv(
+            3 * taps,
+            (k, k),
+            strides=(stride, stride),
+            padding=((pad, pad), (pad, pad)),
+            kernel_init=nn.initializers.zeros,
+            dtype=self.dtype,
+            name="conv_offset",
+        )(x).astype(jnp.float32)
+        out_h, out_w = raw.shape[1:3]
+        offsets = jnp.concatenate([raw[..., :taps], raw[..., taps : 2 * taps]], axis=-1)
+        offsets = offsets.reshape(batch, out_h, out_w, taps, 2)  # (dy, dx) per tap
+        mask = jax.nn.sigmoid(raw[..., 2 * taps :])  # [B, H_out, W_out, taps]
+
+        tap_i, tap_j = jnp.divmod(jnp.arange(taps), k)
+        rows = (jnp.arange(out_h) * stride - pad)[:, None, None] + tap_i[None, None, :]
+        cols = (jnp.arange(out_w) * stride - pad)[None, :, None] + tap_j[None, None, :]
+        y = rows[None] + offsets[..., 0]  # [B, H_out, W_out, taps] input pixel coordinates
+        x_px = cols[None] + offsets[..., 1]
+        # Pixel centre p sits at normalised (p + 0.5) / size (align_corners=False).
+        locations = jnp.stack([(x_px + 0.5) / width, (y + 0.5) / height], axis=-1)
+        queries = out_h * out_w * taps
+        samples = multi_scale_deformable_attention(
+            x.reshape(batch, height * width, 1, channels),
+            ((height, width),),
+            locations.reshape(batch, queries, 1, 1, 1, 2),
+            mask.reshape(batch, queries, 1, 1, 1),
+        )  # [B, H_out * W_out * taps, C], each tap already scaled by its mask
+        kernel = self.param("kernel", _conv_init, (k, k, channels, self.features), jnp.float32)
+        samples = samples.reshape(batch, out_h, out_w, taps, channels).astype(self.dtype)
+        kernel = kernel.reshape(taps, channels, self.features).astype(self.dtype)
+        return jnp.einsum("bhwtc,tco->bhwo", samples, kernel)
 
 
 class BasicBlock(nn.Module):
@@ -107,13 +174,15 @@ class Bottleneck(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.style not in ("pytorch", "caffe"):
             raise ValueError(f"style must be 'pytorch' or 'caffe', got {self.style!r}")
-        if self.dcn:
-            raise NotImplementedError("DCNv2 bottlenecks (conv2) are not implemented yet")
         stride_1x1, stride_3x3 = (self.stride, 1) if self.style == "caffe" else (1, self.stride)
         identity = x
         out = _conv(self.planes, 1, stride_1x1, "conv1", self.dtype)(x)
         out = nn.relu(_frozen_bn("bn1", self.dtype)(out))
-        out = _conv(self.planes, 3, stride_3x3, "conv2", self.dtype)(out)
+        if self.dcn:  # DCNv2 (mmcv's checkpoint keys: conv2.weight, conv2.conv_offset.*)
+            conv2 = ModulatedDeformConv(self.planes, 3, stride_3x3, self.dtype, name="conv2")
+        else:
+            conv2 = _conv(self.planes, 3, stride_3x3, "conv2", self.dtype)
+        out = conv2(out)
         out = nn.relu(_frozen_bn("bn2", self.dtype)(out))
         out = _conv(self.planes * 4, 1, 1, "conv3", self.dtype)(out)
         out = _frozen_bn("bn3", self.dtype)(out)
