@@ -61,6 +61,12 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.heatmap_head = False
     # ... with a velocity branch (L1 at each GT centre cell): the BEV must carry motion.
     m.heatmap_velocity = False
+    # Map segmentation head (SPEC 4; paper Table 5): a mask decoder with one query per
+    # class of bevjax.eval.segmentation.SEG_CLASSES, trained where the data has BEV masks
+    # (the synthetic world; nuScenes map rasters are not read yet).
+    m.seg_head = False
+    m.seg_classes = 5
+    m.seg_layers = 2 if preset == "nano" else 6  # Panoptic SegFormer's mask decoder: 6
     # SCA offset-bias init scale (1: the reference ring of up to 8 feature pixels).
     m.sca_offset_init_scale = 1.0
     m.dtype = "float32"  # compute dtype: 'float32' | 'bfloat16' (params stay float32)
@@ -164,6 +170,11 @@ def _train_config(preset: str) -> ml_collections.ConfigDict:
     t.loss.match_box_weight = 0.25
     t.loss.heatmap_weight = 1.0  # used only with config.model.heatmap_head
     t.loss.heatmap_velocity_weight = 1.0  # used only with config.model.heatmap_velocity
+    # Segmentation masks (config.model.seg_head), on every mask-decoder layer: sigmoid
+    # focal (gamma 2, alpha 0.25, mean over cells) + dice, per class and example (our
+    # choice: the paper's head was never released).
+    t.loss.seg_focal_weight = 1.0
+    t.loss.seg_dice_weight = 1.0
     return t
 
 

@@ -22,6 +22,7 @@ on one device, is sharded by `jax.jit` over a mesh, or is split by `jax.pmap`:
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import jax
@@ -390,3 +391,48 @@ def heatmap_velocity_loss(
         count = lax.psum(count, axis_name)
     total = jnp.where(counted, error, 0.0).sum()
     return config.train.loss.heatmap_velocity_weight * total / jnp.maximum(count, 1.0)
+
+
+# ------------------------------------------------------------------------- segmentation
+def dice_loss(logits: jax.Array, targets: jax.Array, smooth: float = 1.0) -> jax.Array:
+    """1 - (2 sum(p t) + smooth) / (sum(p) + sum(t) + smooth) over the last axis.
+
+    logits [..., N], targets [..., N] in {0, 1} -> [...] (p = sigmoid(logits)). The
+    smoothing term makes an empty target predicted empty cost ~0 instead of 0 / 0.
+    """
+    prob = jax.nn.sigmoid(logits.astype(jnp.float32))
+    targets = targets.astype(jnp.float32)
+    overlap = 2.0 * (prob * targets).sum(-1) + smooth
+    return 1.0 - overlap / (prob.sum(-1) + targets.sum(-1) + smooth)
+
+
+def segmentation_loss(
+    seg_logits: jax.Array,
+    gt_seg: jax.Array,
+    config: ml_collections.ConfigDict,
+    *,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """Mask loss of the segmentation head, summed over its decoder layers.
+
+    seg_logits [L, B, S, H*W] from `BEVSegmentationHead`; gt_seg [B, S, H, W] (0 / 1, the
+    data's BEV masks; row = y, column = x of the BEV frame). Per layer, class and example:
+    seg_focal_weight x the sigmoid focal loss averaged over the cells + seg_dice_weight x
+    the dice loss; then the mean over classes and the examples of the global batch
+    (this device's share under pmap: psum it over `axis_name`).
+    """
+    layers, batch, classes, cells = seg_logits.shape
+    if gt_seg.shape[:2] != (batch, classes) or math.prod(gt_seg.shape[2:]) != cells:
+        raise ValueError(
+            f"gt_seg must be [B={batch}, S={classes}, H, W] with H*W = {cells}, got {gt_seg.shape}"
+        )
+    w = config.train.loss
+    targets = gt_seg.reshape(1, batch, classes, cells).astype(jnp.float32)
+    focal = sigmoid_focal_loss(seg_logits, jnp.broadcast_to(targets, seg_logits.shape))
+    per_mask = float(w.seg_focal_weight) * focal.mean(-1) + float(w.seg_dice_weight) * dice_loss(
+        seg_logits, jnp.broadcast_to(targets, seg_logits.shape)
+    )  # [L, B, S]
+    num_examples = jnp.asarray(batch, jnp.float32)
+    if axis_name is not None:
+        num_examples = lax.psum(num_examples, axis_name)
+    return per_mask.sum() / (classes * num_examples)

@@ -23,7 +23,7 @@ import ml_collections
 from bevjax import geometry
 from bevjax.nn.backbone import build_backbone
 from bevjax.nn.encoder import BEVEncoder
-from bevjax.nn.heads import BEVHeatmapHead, DetectionHead
+from bevjax.nn.heads import BEVHeatmapHead, BEVSegmentationHead, DetectionHead
 from bevjax.nn.neck import FPN
 
 # The frame keys the model reads (others, e.g. gt_boxes or sample_token, are ignored).
@@ -84,6 +84,9 @@ class BEVFormer(nn.Module):
     dropout: float = 0.1
     heatmap_head: bool = False  # auxiliary BEV centre heatmap (training aid, not in the paper)
     heatmap_velocity: bool = False  # ... and a velocity per centre cell
+    seg_head: bool = False  # map segmentation head (SPEC 4)
+    seg_classes: int = 5
+    seg_layers: int = 2
     sca_offset_init_scale: float = 1.0
     dtype: Any = jnp.float32
 
@@ -130,6 +133,16 @@ class BEVFormer(nn.Module):
             dropout=self.dropout,
             dtype=self.dtype,
         )
+        if self.seg_head:
+            self.segmentation = BEVSegmentationHead(
+                self.seg_classes,
+                self.embed_dims,
+                self.num_heads,
+                self.ffn_dims,
+                self.seg_layers,
+                self.dropout,
+                self.dtype,
+            )
         if self.heatmap_head:
             self.heatmap = BEVHeatmapHead(
                 self.num_classes, self.embed_dims, self.heatmap_velocity, self.dtype
@@ -175,7 +188,8 @@ class BEVFormer(nn.Module):
         Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
         'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32), and with
         `heatmap_head` 'bev_heatmap' [B, H*W, classes] logits (+ 'bev_velocity' [B, H*W, 2]
-        with `heatmap_velocity`).
+        with `heatmap_velocity`), and with `seg_head` 'seg_logits' [L, B, S, H*W] (mask
+        logits per mask-decoder layer).
         """
         deterministic = not train
         features = self.image_features(images)
@@ -192,6 +206,8 @@ class BEVFormer(nn.Module):
                 outputs["bev_heatmap"] = dense["logits"]
                 if "velocity" in dense:
                     outputs["bev_velocity"] = dense["velocity"]
+            if self.seg_head:
+                outputs["seg_logits"] = self.segmentation(bev, tuple(self.bev_hw), deterministic)
         return outputs
 
 
@@ -232,6 +248,9 @@ def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
         dropout=float(m.dropout),
         heatmap_head=bool(m.get("heatmap_head", False)),
         heatmap_velocity=bool(m.get("heatmap_velocity", False)),
+        seg_head=bool(m.get("seg_head", False)),
+        seg_classes=int(m.get("seg_classes", 5)),
+        seg_layers=int(m.get("seg_layers", 2)),
         sca_offset_init_scale=float(m.get("sca_offset_init_scale", 1.0)),
         dtype=_DTYPES[m.dtype],
     )

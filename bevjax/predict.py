@@ -149,7 +149,9 @@ def make_predict_fn(
     """A streaming `predict(variables, state, frame) -> (detections, state')`.
 
     detections: boxes [B, K, 9] (x, y, z, w, l, h, yaw, vx, vy in the BEV frame), scores
-    [B, K], labels [B, K] int32, valid [B, K] bool, K = config.model.max_detections.
+    [B, K], labels [B, K] int32, valid [B, K] bool, K = config.model.max_detections; with
+    `config.model.seg_head` also seg [B, S, H, W] float32, the BEV map probabilities
+    (`bevjax.eval.segmentation.SEG_CLASSES`; row = y, column = x of the BEV frame).
     """
     m = config.model
 
@@ -163,6 +165,10 @@ def make_predict_fn(
             int(m.max_detections),
             tuple(m.post_center_range),
         )
+        if "seg_logits" in outputs:  # the map segmentation head: last layer's masks
+            height, width = m.bev_hw
+            logits = outputs["seg_logits"][-1]
+            detections["seg"] = jax.nn.sigmoid(logits).reshape(*logits.shape[:2], height, width)
         return detections, new_state
 
     jitted = jax.jit(predict_jit)

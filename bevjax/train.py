@@ -258,6 +258,10 @@ def _all_finite(tree: PyTree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
 
 
+# Losses of the optional heads, reported next to loss_cls / loss_box when present.
+_AUX_LOSSES = ("loss_heatmap", "loss_heatmap_velocity", "loss_seg")
+
+
 def train_step(
     state: TrainState,
     batch: Mapping[str, jax.Array],
@@ -310,6 +314,16 @@ def train_step(
                 axis_name=axis_name,
             )
             loss = loss + aux["loss_heatmap_velocity"]
+        if "seg_logits" in outputs:  # config.model.seg_head
+            if "gt_seg" not in batch:
+                raise ValueError(
+                    "config.model.seg_head is on but the batch has no 'gt_seg' [B, T, S, H, W] "
+                    "masks: the data source gives none (only the synthetic world does)"
+                )
+            aux["loss_seg"] = losses.segmentation_loss(
+                outputs["seg_logits"], batch["gt_seg"][:, -1], config, axis_name=axis_name
+            )
+            loss = loss + aux["loss_seg"]
         return loss, aux
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -317,7 +331,7 @@ def train_step(
         loss, grads = lax.psum((loss, grads), axis_name)
         aux = dict(aux, loss_cls=lax.psum(aux["loss_cls"], axis_name))
         aux = dict(aux, loss_box=lax.psum(aux["loss_box"], axis_name))
-        for key in ("loss_heatmap", "loss_heatmap_velocity"):
+        for key in _AUX_LOSSES:
             if key in aux:
                 aux = dict(aux, **{key: lax.psum(aux[key], axis_name)})
 
@@ -347,7 +361,7 @@ def train_step(
         "finite": finite,
         "nonfinite_in_a_row": new_state.nonfinite_in_a_row,
     }
-    for key in ("loss_heatmap", "loss_heatmap_velocity"):
+    for key in _AUX_LOSSES:
         if key in aux:
             metrics[key] = aux[key]
     if with_grads:

@@ -31,7 +31,7 @@ from ml_collections import config_flags
 from bevjax import model as model_lib
 from bevjax import predict as predict_lib
 from bevjax import train as train_lib
-from bevjax.eval import detection
+from bevjax.eval import detection, segmentation
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (FILE.py:PRESET).")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints and metrics go.")
@@ -99,11 +99,14 @@ def evaluate_detections(
     predict_fn = predict_fn or predict_lib.make_predict_fn(config)
     state = predict_lib.init_state(config, 1)
     results, gt, ego_translations, kept = {}, {}, {}, []
+    seg_iou = segmentation.BEVIoU(threshold=float(config.eval.segmentation_threshold))
     for batch in frames:
         model_inputs = {k: batch[k] for k in model_lib.FRAME_KEYS}
         detections, state = predict_fn(variables, state, train_lib.device_batch(model_inputs))
         detections = jax.tree.map(lambda x: np.asarray(x)[0], detections)
         frame = {k: np.asarray(v)[0] for k, v in batch.items()}
+        if "seg" in detections and "gt_seg" in frame:
+            seg_iou.update(detections["seg"][None], frame["gt_seg"][None].astype(bool))
         token = str(frame["sample_token"])
         bev2global = np.asarray(frame["bev2global"], np.float64)
         results.update(detection.to_result_json(detections, bev2global, token))
@@ -123,12 +126,17 @@ def evaluate_detections(
     if not gt:
         raise ValueError("evaluation: no held-out frames (check config.data and the split)")
     metrics = detection.evaluate(gt, results, ego_translations or None)
+    if seg_iou.num_samples:
+        metrics["segmentation_iou"] = seg_iou.compute()
     return metrics, results, kept
 
 
 def summary(metrics: Mapping[str, Any]) -> dict[str, float]:
     keys = ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
-    return {k: float(metrics[k]) for k in keys}
+    out = {k: float(metrics[k]) for k in keys}
+    if "segmentation_iou" in metrics:
+        out.update({f"IoU_{k}": float(v) for k, v in metrics["segmentation_iou"].items()})
+    return out
 
 
 # ---------------------------------------------------------------------------- logging
@@ -333,6 +341,9 @@ def _evaluate_and_write(config, variables, workdir, step, writer, predict_fn, pr
         detection.save_results(os.path.join(workdir, f"results_{step}.json"), results)
         if print_table:
             print(detection.format_table(metrics), flush=True)
+            if "segmentation_iou" in metrics:
+                iou = metrics["segmentation_iou"]
+                print("BEV IoU  " + "  ".join(f"{k} {v:.3f}" for k, v in iou.items()), flush=True)
     return result
 
 

@@ -252,3 +252,39 @@ def test_segmentation_lookup_matches_frame_boxes(tmp_path):
     cols = ((frame["gt_boxes"][inside, 0] + 51.2) / cell).astype(int)
     assert np.all(masks[0][rows, cols] == 1)  # every car centre lies on the car mask
     assert masks[2][64, 64] == 1  # the ego stands on the road
+
+
+def test_segmentation_source_masks_follow_the_flipped_world(tmp_path):
+    """Frames of `SegmentationSource` carry the masks; `flip_rig` mirrors them with the
+    boxes, so every car centre stays on the car mask in both worlds."""
+    root = str(tmp_path)
+    synthetic.generate_synthetic(root, 1, 2, 0.1, seed=9, formats=("nuscenes",), workers=1)
+    source = synthetic.SegmentationSource(
+        NuScenesSource(root, synthetic.SYNTHETIC_VERSION, bev_frame="ego"), root, (128, 128)
+    )
+    assert len(source) == 2 and list(source.scene_ids) == [0, 0]
+    cell = 102.4 / 128
+    for frame in (source[1], T.flip_rig(source[1], mirror_axis=1)):
+        masks = frame["gt_seg"]
+        assert masks.shape == (5, 128, 128) and masks.dtype == np.uint8
+        cars = (frame["gt_labels"] == synthetic.CLASS_NAMES.index("car")) & np.all(
+            np.abs(frame["gt_boxes"][:, :2]) < 50, axis=1
+        )
+        assert cars.sum() > 0
+        rows = ((frame["gt_boxes"][cars, 1] + 51.2) / cell).astype(int)
+        cols = ((frame["gt_boxes"][cars, 0] + 51.2) / cell).astype(int)
+        assert np.all(masks[0][rows, cols] == 1)
+    flipped = T.flip_rig(source[1], mirror_axis=1)["gt_seg"]
+    assert not np.array_equal(flipped, source[1]["gt_seg"])  # the world is not symmetric
+
+
+def test_the_seg_head_asks_for_a_source_with_masks():
+    from bevjax import data
+    from bevjax.config import get_config
+
+    config = get_config("nano")
+    config.model.seg_head = True
+    for source in ("nuscenes", "mcap"):
+        config.data.source, config.data.root = source, "/nonexistent"
+        with pytest.raises(ValueError, match="seg_head"):
+            data.make_source(config, "val")

@@ -322,3 +322,30 @@ def test_heatmap_velocity_loss_hand_computed(config):
     )
     weight = config.train.loss.heatmap_velocity_weight
     np.testing.assert_allclose(float(loss), weight * (4.0 + 1.0) / 2, rtol=1e-6)
+
+
+def test_segmentation_loss_hand_computed(config):
+    """Per layer, class and example: focal averaged over cells + dice (numpy, written out),
+    then the mean over classes and examples, summed over layers."""
+    rng = np.random.default_rng(5)
+    layers, batch, classes, height, width = 2, 3, 5, 4, 3
+    logits = rng.normal(size=(layers, batch, classes, height * width)).astype(np.float32)
+    gt = rng.integers(0, 2, (batch, classes, height, width)).astype(np.uint8)
+    gt[0, 1] = 0  # an empty mask: dice falls back on the smoothing term
+    t = gt.reshape(batch, classes, -1).astype(np.float64)
+    p = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    ce = -(t * np.log(p) + (1 - t) * np.log(1 - p))
+    p_wrong = np.where(t == 1, 1 - p, p)
+    alpha = np.where(t == 1, 0.25, 0.75)
+    focal = (alpha * p_wrong**2 * ce).mean(-1)
+    dice = 1 - (2 * (p * t).sum(-1) + 1) / (p.sum(-1) + t.sum(-1) + 1)
+    w = config.train.loss
+    expected = (w.seg_focal_weight * focal + w.seg_dice_weight * dice).sum() / (classes * batch)
+    loss = losses.segmentation_loss(jnp.asarray(logits), jnp.asarray(gt), config)
+    np.testing.assert_allclose(float(loss), expected, rtol=1e-5)
+    # Confident correct masks cost ~0; the same confidence on the wrong side costs a lot.
+    sure = np.where(t[None] == 1, 12.0, -12.0).astype(np.float32)
+    assert float(losses.segmentation_loss(jnp.asarray(sure), jnp.asarray(gt), config)) < 1e-3
+    assert float(losses.segmentation_loss(jnp.asarray(-sure), jnp.asarray(gt), config)) > 1.0
+    with pytest.raises(ValueError, match="gt_seg"):
+        losses.segmentation_loss(jnp.asarray(logits), jnp.asarray(gt[:, :4]), config)

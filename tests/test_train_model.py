@@ -29,6 +29,7 @@ def tiny_nano_config():
     m.dropout = 0.0
     m.heatmap_head = True  # its losses are normalised over the global batch too
     m.heatmap_velocity = True
+    m.seg_head, m.seg_layers = True, 1  # its loss is a mean over the global batch
     config.train.batch_size = BATCH
     config.train.warmup_steps = 2
     config.train.steps = 10
@@ -61,6 +62,7 @@ def random_clips(config, rng):
         "scene_id": np.broadcast_to(np.arange(BATCH)[:, None], (BATCH, FRAMES)).astype(np.int32),
         "gt_boxes": boxes,
         "gt_labels": labels,
+        "gt_seg": rng.integers(0, 2, (BATCH, FRAMES, 5, *config.model.bev_hw), dtype=np.uint8),
     }
 
 

@@ -66,6 +66,8 @@ def test_smoke_run_writes_metrics_checkpoints_and_eval(uninterrupted):
     assert all(np.isfinite(v) for v in losses.values())
     assert all({"step", "loss", "lr", "clips_per_s"} <= set(r) for r in records if "loss" in r)
     assert result["step"] == 6 and 0.0 <= result["eval"]["NDS"] <= 1.0
+    assert 0.0 <= result["eval"]["IoU_road"] <= 1.0  # the smoke preset has the seg head
+    assert all(np.isfinite(r["loss_seg"]) for r in records if "loss" in r)
     assert os.path.isfile(os.path.join(workdir, "eval_6.json"))
     assert os.path.isfile(os.path.join(workdir, "results_6.json"))
     steps = train_lib.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps()

@@ -69,12 +69,16 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     'nuscenes': `NuScenesSource(root, config.data.version, split, config.data.bev_frame)`.
     'mcap': `McapSource` over `root` (a file or a directory of per-scene files); the split
     selects files by scene name through `root/splits.json` when it exists.
+    With `config.model.seg_head` the synthetic frames also carry `gt_seg [5, H, W]` BEV
+    masks on the model's grid (`synthetic.SegmentationSource`); other sources raise.
     """
     data = config.data
     kind = data.source
     if kind not in SOURCES:
         raise ValueError(f"config.data.source must be one of {SOURCES}, got {kind!r}")
     root = data.root
+    model = config.get("model", ml_collections.ConfigDict())
+    seg_head = bool(model.get("seg_head", False))
     if not root and kind == "synthetic":
         syn = data.synthetic
         root = os.path.join(
@@ -97,7 +101,17 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
                 syn.seed,
                 formats=tuple(syn.formats),
             )
-        return NuScenesSource(root, SYNTHETIC_VERSION, split, bev_frame=data.bev_frame)
+        source = NuScenesSource(root, SYNTHETIC_VERSION, split, bev_frame=data.bev_frame)
+        if seg_head:
+            from bevjax.data.synthetic import SegmentationSource
+
+            source = SegmentationSource(source, root, tuple(model.bev_hw), tuple(model.pc_range))
+        return source
+    if seg_head:
+        raise ValueError(
+            f"config.model.seg_head needs BEV map masks, which only the synthetic world "
+            f"provides; config.data.source is {kind!r} (nuScenes map rasters are not read yet)"
+        )
     if kind == "nuscenes":
         from bevjax.data.nuscenes import NuScenesSource
 

@@ -1201,3 +1201,38 @@ def generate_synthetic(
         "seconds": time.perf_counter() - start,
         "split": split,
     }
+
+
+class SegmentationSource:
+    """A frame source of a generated synthetic dataset whose frames also carry
+    `gt_seg [5, H, W] uint8` (`SegmentationLookup` on the frame's scene, time and
+    bev2global; SEGMENTATION_CLASSES order, row = y, column = x of the BEV frame).
+
+    Everything else (len, scene_ids, ...) is the wrapped source's. The masks travel with
+    the frame through the transforms (`transforms.flip_rig` mirrors them with the world).
+    """
+
+    def __init__(
+        self,
+        source,
+        root: str,
+        bev_hw: tuple[int, int],
+        pc_range: Sequence[float] = geometry.PC_RANGE,
+    ):
+        self.source = source
+        self.lookup = SegmentationLookup(root)
+        self.bev_hw = (int(bev_hw[0]), int(bev_hw[1]))
+        self.pc_range = tuple(float(v) for v in pc_range)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int) -> dict:
+        frame = dict(self.source[index])
+        frame["gt_seg"] = self.lookup(frame, self.bev_hw, self.pc_range)
+        return frame
+
+    def __getattr__(self, name: str):
+        if name == "source":  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.source, name)

@@ -147,6 +147,9 @@ def flip_rig(frame: dict, mirror_axis: int | None = None, permute_cameras: bool 
         c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
         boxes[:, 6] = np.arctan2(F3[1, 1] * s, F3[0, 0] * c)
         out["gt_boxes"] = boxes
+    if "gt_seg" in frame:  # [S, H, W] masks, row = y, column = x of the BEV frame
+        seg = np.asarray(frame["gt_seg"])
+        out["gt_seg"] = np.ascontiguousarray(seg[:, ::-1] if mirror_axis == 1 else seg[..., ::-1])
     if "can_bus" in frame:
         can = np.array(frame["can_bus"], np.float64, copy=True)
         can[0:3] = F3 @ can[0:3]

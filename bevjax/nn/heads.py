@@ -1,5 +1,6 @@
 """Detection head (SPEC 3): a DETR decoder over the BEV with iterative box refinement,
-and the NMS-free top-K decode to the detection contract.
+the NMS-free top-K decode to the detection contract, and the map segmentation head
+(SPEC 4).
 
 Object queries come from one (Q, 2C) table: the first C columns are the positional part,
 the rest the content. The initial reference point is sigmoid(Linear(C -> 3)(positional)).
@@ -15,6 +16,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bevjax import geometry
 from bevjax.nn.attention import (
@@ -204,6 +206,116 @@ class BEVHeatmapHead(nn.Module):
         if self.velocity:
             outputs["velocity"] = branch("velocity", "velocity_conv", 2)
         return outputs
+
+
+# Mask prior sigmoid(bias) = 0.1 at initialisation (most cells are empty in most classes).
+_mask_bias_init = nn.initializers.constant(-2.19)
+
+
+class MaskDecoderLayer(nn.Module):
+    """One layer of the mask decoder: class queries [B, S, C] attend to the BEV keys /
+    values [B, H*W, C] with vanilla multi-head attention -> LN -> self-attention -> LN ->
+    FFN -> LN. Returns (queries [B, S, C], attention logits [B, heads, S, H*W] float32)."""
+
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, query, query_pos, keys, values, deterministic=True):
+        c, heads = self.embed_dims, self.num_heads
+        split = lambda t: t.reshape(*t.shape[:-1], heads, c // heads)  # noqa: E731
+        q = split(nn.Dense(c, dtype=self.dtype, name="q_proj")(query + query_pos))
+        k = split(nn.Dense(c, dtype=self.dtype, name="k_proj")(keys))
+        v = split(nn.Dense(c, dtype=self.dtype, name="v_proj")(values))
+        logits = jnp.einsum("bshd,bnhd->bhsn", q, k).astype(jnp.float32) / np.sqrt(c // heads)
+        weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        attended = jnp.einsum("bhsn,bnhd->bshd", weights, v).reshape(query.shape)
+        attended = nn.Dense(c, dtype=self.dtype, name="out_proj")(attended)
+        query = query + nn.Dropout(self.dropout)(attended, deterministic=deterministic)
+        query = layer_norm("norm1", self.dtype)(query)
+        query = MultiHeadSelfAttention(c, heads, self.dropout, self.dtype, name="self_attn")(
+            query, query_pos, deterministic
+        )
+        query = layer_norm("norm2", self.dtype)(query)
+        query = FeedForward(c, self.ffn_dims, self.dropout, self.dtype, name="ffn")(
+            query, deterministic
+        )
+        return layer_norm("norm3", self.dtype)(query), logits
+
+
+class BEVSegmentationHead(nn.Module):
+    """Map segmentation head (paper appendix; SPEC 4): Panoptic SegFormer's mask decoder
+    with one fixed, learned query per class.
+
+    bev [B, H*W, C] (flat index = row * W + col) -> mask logits [L, B, S, H*W] float32, one
+    set per decoder layer (deep supervision; the last is the prediction), S = num_classes
+    in `bevjax.eval.segmentation.SEG_CLASSES` order.
+
+    The BEV is the keys (plus a learned row / column positional embedding, [H, C/2] and
+    [W, C/2]) and the values. The masks come from the attention maps: layer l's mask logit
+    of class s at cell n is a learned 1x1 combination of the attention logits
+    q_s . k_n / sqrt(d) of every head of layers 1..l. No classification branch: every query
+    is its class.
+    """
+
+    num_classes: int = 5
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    num_layers: int = 2
+    dropout: float = 0.1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(
+        self, bev: jax.Array, bev_hw: tuple[int, int], deterministic: bool = True
+    ) -> jax.Array:
+        batch, cells, channels = bev.shape
+        height, width = bev_hw
+        if cells != height * width or channels != self.embed_dims:
+            raise ValueError(
+                f"bev: expected [B, {height}x{width}={height * width}, {self.embed_dims}], "
+                f"got {bev.shape}"
+            )
+        half = self.embed_dims // 2
+        init = nn.initializers.uniform(1.0)  # torch nn.Embedding's N(0, 1) would also do
+        rows = self.param("row_embed", init, (height, half), jnp.float32)
+        cols = self.param("col_embed", init, (width, self.embed_dims - half), jnp.float32)
+        pos = jnp.concatenate(
+            [
+                jnp.broadcast_to(rows[:, None, :], (height, width, half)),
+                jnp.broadcast_to(cols[None, :, :], (height, width, self.embed_dims - half)),
+            ],
+            axis=-1,
+        ).reshape(1, cells, self.embed_dims)
+        values = bev.astype(self.dtype)
+        keys = (bev + pos).astype(self.dtype)
+        table = self.param(
+            "class_queries", nn.initializers.normal(1.0), (self.num_classes, 2 * channels)
+        )
+        query_pos = jnp.broadcast_to(table[None, :, :channels], (batch, self.num_classes, channels))
+        query = jnp.broadcast_to(table[None, :, channels:], (batch, self.num_classes, channels))
+        query_pos, query = query_pos.astype(self.dtype), query.astype(self.dtype)
+        maps, masks = [], []
+        for layer in range(self.num_layers):
+            query, logits = MaskDecoderLayer(
+                self.embed_dims,
+                self.num_heads,
+                self.ffn_dims,
+                self.dropout,
+                self.dtype,
+                name=f"layers_{layer}",
+            )(query, query_pos, keys, values, deterministic)
+            maps.append(logits)
+            stacked = jnp.concatenate(maps, axis=1)  # [B, (l + 1) * heads, S, H*W]
+            mask = nn.Dense(1, bias_init=_mask_bias_init, dtype=jnp.float32, name=f"mask_{layer}")(
+                jnp.moveaxis(stacked, 1, -1)
+            )
+            masks.append(mask[..., 0])
+        return jnp.stack(masks)
 
 
 def decode_detections(

@@ -36,6 +36,7 @@ def _shrink_for_smoke(config: ml_collections.ConfigDict) -> None:
     m.num_queries = 40
     m.max_detections = 40
     m.sca_capacity = 0
+    m.seg_head, m.seg_layers = True, 1  # the map segmentation path runs in CI too
     d = config.data
     d.synthetic.num_scenes, d.synthetic.samples_per_scene = 3, 5
     d.synthetic.scale = 0.06  # 96x54 images, padded to 96x64
