@@ -107,16 +107,36 @@ def draw_on_camera(
     return out
 
 
+# Map classes (bevjax.eval.segmentation.SEG_CLASSES) tinted under the boxes: road,
+# lane, ped_crossing, vehicles (car is inside vehicles).
+SEG_COLOURS = {2: (70, 70, 70), 3: (0, 160, 90), 4: (0, 170, 200), 1: (40, 60, 200)}
+
+
+def bev_mask_view(mask: np.ndarray, size_px: int) -> np.ndarray:
+    """A BEV grid [H, W] (row = y, column = x of the BEV frame, both increasing) as the
+    top view's pixels [size_px, size_px] (x up, y left), nearest-neighbour."""
+    view = np.asarray(mask).T[::-1, ::-1]
+    return cv2.resize(
+        np.ascontiguousarray(view), (size_px, size_px), interpolation=cv2.INTER_NEAREST
+    )
+
+
 def draw_bev(
     pred_boxes: np.ndarray,
     pred_labels: np.ndarray,
     gt_boxes: np.ndarray,
     pc_range: Sequence[float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
     size_px: int = 512,
+    seg: np.ndarray | None = None,
 ) -> np.ndarray:
     """A top view [size_px, size_px, 3] uint8: GT footprints in green, predictions in
-    their class colours, ego at the centre, x up (forward), y left."""
+    their class colours, ego at the centre, x up (forward), y left; with `seg`
+    ([S, H, W] map probabilities) the cells at >= 0.5 tinted in SEG_COLOURS below."""
     canvas = np.full((size_px, size_px, 3), 30, np.uint8)
+    if seg is not None:
+        for index, colour in SEG_COLOURS.items():
+            if index < len(seg):
+                canvas[bev_mask_view(np.asarray(seg[index]) >= 0.5, size_px)] = colour
     x_min, y_min, _, x_max, y_max, _ = pc_range
     scale_x, scale_y = size_px / (x_max - x_min), size_px / (y_max - y_min)
 
@@ -156,6 +176,7 @@ def detection_figure(
     score_threshold: float = 0.3,
     camera_width: int = 400,
     pc_range: Sequence[float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+    seg: np.ndarray | None = None,
 ) -> np.ndarray:
     """One frame's picture [H', W', 3] uint8 RGB: the six cameras (2 x 3: front left,
     front, front right / back left, back, back right; predictions in class colours, GT
@@ -163,7 +184,8 @@ def detection_figure(
 
     frame: one frame of the contract (`images [N, H, W, 3]`, `lidar2img [N, 4, 4]`,
     optional `gt_boxes [M, 9]`, `gt_labels [M]` with -1 padding); boxes [K, 9],
-    labels [K], scores [K]: detections (those with score >= score_threshold are drawn).
+    labels [K], scores [K]: detections (those with score >= score_threshold are drawn);
+    seg [S, H, W]: the map segmentation, tinted on the BEV (see `draw_bev`).
     """
     images = np.asarray(frame["images"])
     lidar2img = np.asarray(frame["lidar2img"], np.float64)
@@ -187,7 +209,7 @@ def detection_figure(
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.concatenate(tiles[i : i + 3], axis=1) for i in range(0, len(tiles), 3)]
     cameras = np.concatenate(rows, axis=0)
-    bev = draw_bev(boxes, labels, gt_boxes, pc_range, size_px=cameras.shape[0])
+    bev = draw_bev(boxes, labels, gt_boxes, pc_range, size_px=cameras.shape[0], seg=seg)
     return np.concatenate([cameras, bev], axis=1)
 
 

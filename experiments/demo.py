@@ -80,7 +80,7 @@ def _figure(config, variables, path: str, history_frames: int = 5) -> None:
             threshold = max(float(np.sort(scores)[-20]) if len(scores) >= 20 else 0.0, 0.05)
             image = viz.detection_figure(
                 frame, detections["boxes"][keep], detections["labels"][keep], scores,
-                score_threshold=threshold,
+                score_threshold=threshold, seg=detections.get("seg"),
             )  # fmt: skip
             viz.save_png(path, image)
             return
@@ -96,6 +96,13 @@ def _markdown(rows: dict[str, dict[str, float]], steps: int, minutes: float) -> 
     ]
     for name, row in rows.items():
         lines.append(f"| {name} | " + " | ".join(f"{row[k]:.3f}" for k in SUMMARY_KEYS) + " |")
+    seg_keys = [k for k in next(iter(rows.values())) if k.startswith("IoU_")]
+    if seg_keys:  # the map segmentation head (config.model.seg_head)
+        lines += ["", "| model (BEV IoU) | " + " | ".join(k[4:] for k in seg_keys) + " |"]
+        lines.append("|---|" + "---|" * len(seg_keys))
+        for name, row in rows.items():
+            values = " | ".join(f"{row[k]:.3f}" for k in seg_keys)
+            lines.append(f"| {name} | {values} |")
     return "\n".join(lines) + "\n"
 
 

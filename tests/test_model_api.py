@@ -41,11 +41,13 @@ def predict(config):
     return make_predict_fn(config)
 
 
-def test_tiny_and_base_parameter_counts():
+def test_tiny_small_base_parameter_counts():
     tiny = param_count(abstract_variables("tiny")["params"])
     base = param_count(abstract_variables("base")["params"])
     assert abs(tiny - 33.52e6) <= 0.005 * 33.52e6, tiny
     assert abs(base - 69.03e6) <= 0.005 * 69.03e6, base
+    small = param_count(abstract_variables("small")["params"])
+    assert abs(small - 59.46e6) <= 0.005 * 59.46e6, small
     # The backbones alone are torchvision's ResNet-50 / ResNet-101 without the classifier.
     assert param_count(abstract_variables("tiny")["params"]["image_backbone"]) == 23_508_032
     # ... and base's DCNv2 offset convs: (C_in * 9 * 27 + 27) for 23 + 3 blocks of planes

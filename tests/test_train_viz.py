@@ -48,3 +48,22 @@ def test_detection_figure_layout():
     tile_height = int(round(height * 160 / width))
     assert figure.shape == (2 * tile_height, 3 * 160 + 2 * tile_height, 3)
     assert figure.dtype == np.uint8
+
+
+def test_bev_masks_land_where_the_boxes_are_drawn():
+    """A map cell at BEV (x, y) is tinted at the pixel `draw_bev` puts a box centre at
+    (x, y): x up, y left, as the boxes."""
+    bev_hw, size = (50, 50), 200
+    cell = 102.4 / 50
+    for x, y in ((40.0, 20.0), (-30.0, 10.0), (5.0, -45.0)):
+        mask = np.zeros(bev_hw, bool)
+        mask[int((y + 51.2) / cell), int((x + 51.2) / cell)] = True
+        view = viz.bev_mask_view(mask, size)
+        col, row = int((51.2 - y) * size / 102.4), int((51.2 - x) * size / 102.4)
+        assert view[row, col], (x, y)
+        assert view.sum() == (size // 50) ** 2
+    seg = np.zeros((5, *bev_hw), np.float32)
+    seg[2, 25, 25] = 0.9  # road under the ego
+    canvas = viz.draw_bev(np.zeros((0, 9)), np.zeros(0), np.zeros((0, 9)), size_px=size, seg=seg)
+    assert tuple(canvas[size // 2 - 2, size // 2 - 2]) == viz.SEG_COLOURS[2]  # x, y ~ +1 m
+    assert tuple(canvas[size // 2 + 2, size // 2 + 10]) == (30, 30, 30)  # x, y ~ -1, -5 m
