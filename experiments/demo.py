@@ -5,9 +5,10 @@ r"""`make demo`: BEVFormer nano learns the synthetic world on a CPU, end to end.
 1. Generates the synthetic dataset (10 scenes x 30 keyframes x 6 cameras, 224x126) into
    data/synthetic_nano, or reuses it.
 2. Scores the untrained nano model on the held-out scenes (the baseline NDS).
-3. Trains nano (temporal, clips of 2 frames) for `--demo_steps` steps (about 7.5 minutes
-   on 2 cores), then evaluates it, and once more with every camera blanked to grey: the
-   check that the score comes from the images.
+3. Trains nano (temporal, clips of 2 frames; detection and map segmentation jointly)
+   for `--demo_steps` steps (about 7.5 minutes on 2 cores), then evaluates it (nuScenes
+   metrics and BEV IoU), and once more with every camera blanked to grey: the check
+   that the score comes from the images.
 4. With --demo_static, also trains the static variant (BEVFormer-S:
    `model.temporal=False`, single frames) for the same number of steps (about 6 more
    minutes), then evaluates it: the paper's temporal vs static mAVE comparison.

@@ -25,9 +25,9 @@ def test_first_mask_is_a_combination_of_the_attention_logits(head_and_variables)
     masks = np.asarray(head.apply(variables, jnp.asarray(bev), HW))
     assert masks.shape == (2, 2, 5, HW[0] * HW[1])
     p = jax.tree.map(lambda x: np.asarray(x, np.float64), variables["params"])
-    rows, cols = p["row_embed"], p["col_embed"]
+    rows, cols = p["positional_row"], p["positional_col"]  # the encoder's encoding
     pos = np.concatenate(
-        [np.repeat(rows[:, None], HW[1], 1), np.repeat(cols[None], HW[0], 0)], -1
+        [np.repeat(cols[None], HW[0], 0), np.repeat(rows[:, None], HW[1], 1)], -1
     ).reshape(-1, C)
     table = p["class_queries"]
     layer = p["layers_0"]

@@ -486,5 +486,22 @@ class FeedForward(nn.Module):
         return x + h
 
 
+def learned_bev_positions(module: nn.Module, bev_hw: tuple[int, int], dims: int) -> jax.Array:
+    """The reference's LearnedPositionalEncoding on the BEV grid, as `module`'s parameters
+    'positional_row' [H, dims/2] and 'positional_col' [W, dims/2] (uniform(0, 1) init):
+    -> [H*W, dims] float32, concat(column table, row table) per cell (row-major)."""
+    bev_h, bev_w = bev_hw
+    half = dims // 2
+    row_table = module.param("positional_row", nn.initializers.uniform(1.0), (bev_h, half))
+    col_table = module.param("positional_col", nn.initializers.uniform(1.0), (bev_w, half))
+    return jnp.concatenate(
+        [
+            jnp.broadcast_to(col_table[None, :, :], (bev_h, bev_w, half)),
+            jnp.broadcast_to(row_table[:, None, :], (bev_h, bev_w, half)),
+        ],
+        axis=-1,
+    ).reshape(bev_h * bev_w, 2 * half)
+
+
 def layer_norm(name: str, dtype) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=LN_EPS, dtype=dtype, name=name)

@@ -21,6 +21,7 @@ from bevjax.nn.attention import (
     TemporalSelfAttention,
     gather_hit_views,
     layer_norm,
+    learned_bev_positions,
 )
 
 
@@ -130,16 +131,7 @@ class BEVEncoder(nn.Module):
             raise ValueError(f"expected {self.num_levels} feature levels, got {len(features)}")
 
         bev_queries = self.param("bev_embedding", nn.initializers.normal(1.0), (num_query, c))
-        # Learned positional encoding: concat(column table, row table), uniform(0, 1) init.
-        row_table = self.param("positional_row", nn.initializers.uniform(1.0), (bev_h, c // 2))
-        col_table = self.param("positional_col", nn.initializers.uniform(1.0), (bev_w, c // 2))
-        query_pos = jnp.concatenate(
-            [
-                jnp.broadcast_to(col_table[None, :, :], (bev_h, bev_w, c // 2)),
-                jnp.broadcast_to(row_table[:, None, :], (bev_h, bev_w, c // 2)),
-            ],
-            axis=-1,
-        ).reshape(num_query, c)
+        query_pos = learned_bev_positions(self, (bev_h, bev_w), c)  # [Q, C]
 
         xavier = nn.initializers.xavier_uniform()
         ego = nn.Dense(c // 2, kernel_init=xavier, dtype=self.dtype, name="can_bus_mlp_0")(

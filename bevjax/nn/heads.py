@@ -24,6 +24,7 @@ from bevjax.nn.attention import (
     FeedForward,
     MultiHeadSelfAttention,
     layer_norm,
+    learned_bev_positions,
 )
 
 LOGIT_EPS = 1e-5
@@ -254,8 +255,8 @@ class BEVSegmentationHead(nn.Module):
     set per decoder layer (deep supervision; the last is the prediction), S = num_classes
     in `bevjax.eval.segmentation.SEG_CLASSES` order.
 
-    The BEV is the keys (plus a learned row / column positional embedding, [H, C/2] and
-    [W, C/2]) and the values. The masks come from the attention maps: layer l's mask logit
+    The BEV is the keys (plus its own learned positional encoding, as the encoder's) and
+    the values. The masks come from the attention maps: layer l's mask logit
     of class s at cell n is a learned 1x1 combination of the attention logits
     q_s . k_n / sqrt(d) of every head of layers 1..l. No classification branch: every query
     is its class.
@@ -280,19 +281,9 @@ class BEVSegmentationHead(nn.Module):
                 f"bev: expected [B, {height}x{width}={height * width}, {self.embed_dims}], "
                 f"got {bev.shape}"
             )
-        half = self.embed_dims // 2
-        init = nn.initializers.uniform(1.0)  # torch nn.Embedding's N(0, 1) would also do
-        rows = self.param("row_embed", init, (height, half), jnp.float32)
-        cols = self.param("col_embed", init, (width, self.embed_dims - half), jnp.float32)
-        pos = jnp.concatenate(
-            [
-                jnp.broadcast_to(rows[:, None, :], (height, width, half)),
-                jnp.broadcast_to(cols[None, :, :], (height, width, self.embed_dims - half)),
-            ],
-            axis=-1,
-        ).reshape(1, cells, self.embed_dims)
+        pos = learned_bev_positions(self, bev_hw, self.embed_dims)  # [H*W, C]
         values = bev.astype(self.dtype)
-        keys = (bev + pos).astype(self.dtype)
+        keys = (bev + pos[None]).astype(self.dtype)
         table = self.param(
             "class_queries", nn.initializers.normal(1.0), (self.num_classes, 2 * channels)
         )

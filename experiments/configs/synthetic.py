@@ -4,7 +4,8 @@ r"""BEVFormer nano on the synthetic multi-camera world (no download; CPU-sized).
       --workdir runs/synthetic_nano
 
 Presets (the part after ':'):
-  nano         temporal BEVFormer nano, the demo's model (`make demo`).
+  nano         temporal BEVFormer nano with the map segmentation head, the demo's
+               model (`make demo`).
   nano_static  the same without history (BEVFormer-S, `model.temporal=False`): the
                temporal vs static mAVE comparison.
   smoke        a shrunk model on a tiny world: a few steps in seconds (tests, CI).
@@ -83,6 +84,10 @@ def get_config(arg: str = "nano") -> ml_collections.ConfigDict:
     m.cnn_strides = (2, 2, 2, 1)
     m.heatmap_head = True
     m.sca_offset_init_scale = 0.25
+    # Detection and map segmentation trained jointly (paper Table 4; the world has BEV
+    # masks). Temporal nano, 1200 steps, one run each: NDS 0.077 / mAP 0.035 with the
+    # head against 0.066 / 0.021 without.
+    m.seg_head = True
 
     # -- train: short CPU runs want a short warm-up and a higher rate than the paper's;
     # nano's small CNN starts from scratch (no ImageNet weights), so its backbone
