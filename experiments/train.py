@@ -57,6 +57,12 @@ def make_train_iterator(config: ml_collections.ConfigDict) -> Any:
     from bevjax import data
     from bevjax.data import loader
 
+    if config.model.get("seg_head", False) and config.data.source != "synthetic":
+        raise ValueError(
+            "config.model.seg_head needs BEV map masks to train on, which only the "
+            f"synthetic world provides; config.data.source is {config.data.source!r} "
+            "(nuScenes map rasters are not read yet)"
+        )
     source = data.make_source(config, "train")
     return iter(loader.make_train_loader(config, source, seed=int(config.seed)))
 

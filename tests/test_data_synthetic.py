@@ -276,15 +276,3 @@ def test_segmentation_source_masks_follow_the_flipped_world(tmp_path):
         assert np.all(masks[0][rows, cols] == 1)
     flipped = T.flip_rig(source[1], mirror_axis=1)["gt_seg"]
     assert not np.array_equal(flipped, source[1]["gt_seg"])  # the world is not symmetric
-
-
-def test_the_seg_head_asks_for_a_source_with_masks():
-    from bevjax import data
-    from bevjax.config import get_config
-
-    config = get_config("nano")
-    config.model.seg_head = True
-    for source in ("nuscenes", "mcap"):
-        config.data.source, config.data.root = source, "/nonexistent"
-        with pytest.raises(ValueError, match="seg_head"):
-            data.make_source(config, "val")

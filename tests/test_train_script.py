@@ -247,3 +247,14 @@ def test_sigkill_then_restart_resumes_with_same_losses(data_root, uninterrupted,
     for step, loss in resumed.items():
         np.testing.assert_allclose(loss, reference[step], rtol=1e-6, err_msg=f"step {step}")
     assert not os.path.exists(partial)
+
+
+def test_seg_training_asks_for_a_source_with_masks():
+    """Only the synthetic world has BEV masks: training the seg head elsewhere stops at
+    once with the reason (evaluation and predict work anywhere)."""
+    config = synthetic.get_config("smoke")
+    assert config.model.seg_head
+    for source in ("nuscenes", "mcap"):
+        config.data.source, config.data.root = source, "/nonexistent"
+        with pytest.raises(ValueError, match="seg_head"):
+            train_script.make_train_iterator(config)

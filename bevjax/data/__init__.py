@@ -70,7 +70,9 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     'mcap': `McapSource` over `root` (a file or a directory of per-scene files); the split
     selects files by scene name through `root/splits.json` when it exists.
     With `config.model.seg_head` the synthetic frames also carry `gt_seg [5, H, W]` BEV
-    masks on the model's grid (`synthetic.SegmentationSource`); other sources raise.
+    masks on the model's grid (`synthetic.SegmentationSource`); other sources have none
+    (nuScenes map rasters are not read yet), so a seg model trains only on the synthetic
+    world but evaluates / predicts anywhere (without IoU).
     """
     data = config.data
     kind = data.source
@@ -107,11 +109,6 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
 
             source = SegmentationSource(source, root, tuple(model.bev_hw), tuple(model.pc_range))
         return source
-    if seg_head:
-        raise ValueError(
-            f"config.model.seg_head needs BEV map masks, which only the synthetic world "
-            f"provides; config.data.source is {kind!r} (nuScenes map rasters are not read yet)"
-        )
     if kind == "nuscenes":
         from bevjax.data.nuscenes import NuScenesSource
 
