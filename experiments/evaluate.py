@@ -16,6 +16,11 @@ plain-text table (NDS, mAP, mATE, mASE, mAOE, mAVE, mAAE and per class). With
 Does the model read its cameras? `--blank_images` evaluates the checkpoint with every
 camera image replaced by mid-grey: a model that uses its images falls towards the
 untrained score, one that has only learned a prior of where objects sit keeps its score.
+
+Robustness to camera extrinsics (paper appendix): `--extrinsics_noise=1,2,3,4` evaluates
+the checkpoint again at each noise level (`bevjax.eval.robustness`: every frame's
+cameras get fresh rotation / translation noise, seeded by --noise_seed) and prints NDS /
+mAP per level next to the clean evaluation (in metrics.json / metrics.md too).
 """
 
 from __future__ import annotations
@@ -26,9 +31,11 @@ import os
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import numpy as np
 from absl import app, flags
 
 from bevjax.eval import detection as det
+from bevjax.eval import robustness
 from bevjax.eval import visibility as visibility_lib
 from experiments import train as train_script  # defines --config (FILE.py:PRESET)
 
@@ -42,6 +49,10 @@ flags.DEFINE_bool("visibility", False, "Also report recall by visibility bin.")
 flags.DEFINE_bool(
     "blank_images", False, "With --checkpoint: replace every camera image by mid-grey (128)."
 )
+flags.DEFINE_list(
+    "extrinsics_noise", [], "With --checkpoint: also evaluate at these noise levels (1,2,3,4)."
+)
+flags.DEFINE_integer("noise_seed", 0, "Seed of the extrinsics noise.")
 FLAGS = flags.FLAGS
 
 
@@ -114,6 +125,10 @@ def write_report(result: Mapping[str, Any], out_dir: str, extra: Mapping | None 
         bins = extra["visibility"]["recall"]
         markdown += "\n| visibility | " + " | ".join(bins) + " |\n|---|" + "---|" * len(bins) + "\n"
         markdown += "| recall | " + " | ".join(f"{v:.3f}" for v in bins.values()) + " |\n"
+    if extra and "robustness" in extra:
+        markdown += "\n| extrinsics noise level | NDS | mAP |\n|---|---|---|\n"
+        for level, m in extra["robustness"].items():
+            markdown += f"| {level} | {m['NDS']:.3f} | {m['mAP']:.3f} |\n"
     with open(os.path.join(out_dir, "metrics.md"), "w") as f:
         f.write(markdown)
 
@@ -137,10 +152,19 @@ def evaluate_result_file(
     return metrics, extra
 
 
-def evaluate_checkpoint(checkpoint: str, config, split: str | None, blank: bool = False):
+def evaluate_checkpoint(
+    checkpoint: str,
+    config,
+    split: str | None,
+    blank: bool = False,
+    noise_level: float = 0.0,
+    noise_seed: int = 0,
+):
     """Stream the held-out frames of `config.data` through the checkpoint's model (the
     history state carried frame to frame) and score them like `evaluate_result_file`;
-    `blank` feeds grey images instead (`experiments.train.blank_images`).
+    `blank` feeds grey images instead (`experiments.train.blank_images`); `noise_level`
+    > 0 perturbs every frame's extrinsics (`robustness.perturb_frame`, numpy Generator
+    seeded by `noise_seed`).
 
     Returns (metrics, extra) where extra holds the restored step and the detections in
     the result format (written as results.json next to the metrics).
@@ -149,8 +173,14 @@ def evaluate_checkpoint(checkpoint: str, config, split: str | None, blank: bool 
     frames = train_script.eval_frames(config, split or "val")
     if blank:
         frames = train_script.blank_images(frames)
+    if noise_level:
+        rng = np.random.default_rng(noise_seed)
+        frames = (robustness.perturb_frame(f, float(noise_level), rng) for f in frames)
     metrics, results, _ = train_script.evaluate_detections(config, variables, frames)
-    return metrics, {"checkpoint_step": step, "results": results, "blank_images": blank}
+    extra = {"checkpoint_step": step, "results": results, "blank_images": blank}
+    if noise_level:
+        extra["extrinsics_noise"] = {"level": float(noise_level), "seed": noise_seed}
+    return metrics, extra
 
 
 def main(argv):
@@ -165,7 +195,18 @@ def main(argv):
             FLAGS.checkpoint, FLAGS.config, split, FLAGS.blank_images
         )
         results = extra.pop("results")
+        noisy = {}
+        for level in FLAGS.extrinsics_noise:
+            level_metrics, _ = evaluate_checkpoint(
+                FLAGS.checkpoint, FLAGS.config, split, FLAGS.blank_images, float(level),
+                FLAGS.noise_seed,
+            )  # fmt: skip
+            noisy[level] = {k: float(level_metrics[k]) for k in ("NDS", "mAP")}
+        if noisy:
+            extra["robustness"] = {"0": {k: float(metrics[k]) for k in ("NDS", "mAP")}, **noisy}
     else:
+        if FLAGS.extrinsics_noise:
+            raise app.UsageError("--extrinsics_noise needs --checkpoint (it changes the inputs)")
         if FLAGS.blank_images:
             raise app.UsageError("--blank_images needs --checkpoint (it changes the inputs)")
         if not FLAGS.gt:
@@ -178,6 +219,11 @@ def main(argv):
     if "visibility" in extra:
         recall = extra["visibility"]["recall"]
         print("\nrecall by visibility: " + "  ".join(f"{k}: {v:.3f}" for k, v in recall.items()))
+    if "robustness" in extra:
+        print("\nextrinsics noise level: " + "  ".join(
+            f"{level}: NDS {m['NDS']:.3f} mAP {m['mAP']:.3f}"
+            for level, m in extra["robustness"].items()
+        ))  # fmt: skip
     if FLAGS.out_dir:
         write_report(metrics, FLAGS.out_dir, extra)
         if results is not None:

@@ -258,3 +258,21 @@ def test_seg_training_asks_for_a_source_with_masks():
         config.data.source, config.data.root = source, "/nonexistent"
         with pytest.raises(ValueError, match="seg_head"):
             train_script.make_train_iterator(config)
+
+
+def test_extrinsics_noise_evaluation_is_seeded_and_changes_detections(data_root, uninterrupted):
+    """--extrinsics_noise: the same seed gives the same detections, noise changes them."""
+    from experiments import evaluate as evaluate_cli
+
+    workdir, _ = uninterrupted
+    config = smoke_config(data_root)
+    checkpoint = os.path.join(workdir, "checkpoints")
+    _, clean = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val")
+    _, noisy = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val", noise_level=4.0)
+    _, again = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val", noise_level=4.0)
+    assert noisy["extrinsics_noise"] == {"level": 4.0, "seed": 0}
+    token = sorted(clean["results"])[0]
+    boxes = [d["translation"] for d in clean["results"][token]]
+    noisy_boxes = [d["translation"] for d in noisy["results"][token]]
+    assert not np.allclose(boxes, noisy_boxes)
+    assert noisy["results"] == again["results"]
