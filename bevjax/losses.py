@@ -428,10 +428,10 @@ def segmentation_loss(
         )
     w = config.train.loss
     targets = gt_seg.reshape(1, batch, classes, cells).astype(jnp.float32)
-    focal = sigmoid_focal_loss(seg_logits, jnp.broadcast_to(targets, seg_logits.shape))
-    per_mask = float(w.seg_focal_weight) * focal.mean(-1) + float(w.seg_dice_weight) * dice_loss(
-        seg_logits, jnp.broadcast_to(targets, seg_logits.shape)
-    )  # [L, B, S]
+    targets = jnp.broadcast_to(targets, seg_logits.shape)  # the same masks for every layer
+    focal = sigmoid_focal_loss(seg_logits, targets).mean(-1)
+    dice = dice_loss(seg_logits, targets)
+    per_mask = float(w.seg_focal_weight) * focal + float(w.seg_dice_weight) * dice  # [L, B, S]
     num_examples = jnp.asarray(batch, jnp.float32)
     if axis_name is not None:
         num_examples = lax.psum(num_examples, axis_name)

@@ -195,7 +195,8 @@ class ClipTransform(grain.RandomMapTransform):
         return {k: np.stack([fr[k] for fr in out]) for k in out[-1]}
 
 
-def _clip_length(config: ml_collections.ConfigDict) -> int:
+def clip_length(config: ml_collections.ConfigDict) -> int:
+    """Frames per training clip: config.data.clip_length, else config.train.clip_length."""
     if "clip_length" in config.data and config.data.clip_length:
         return int(config.data.clip_length)
     if "train" in config and "clip_length" in config.train:
@@ -247,7 +248,7 @@ def make_train_loader(
         seed=int(seed) % 2**32,
     )
     operations = [
-        ClipTransform(source, data, _clip_length(config), int(data.get("clip_window", 4))),
+        ClipTransform(source, data, clip_length(config), int(data.get("clip_window", 4))),
         grain.Batch(batch_size=global_batch // shard_count, drop_remainder=True),
     ]
     workers = int(data.get("num_workers", 0)) if worker_count is None else worker_count

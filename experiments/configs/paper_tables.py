@@ -18,6 +18,7 @@ from collections.abc import Sequence
 
 import ml_collections
 
+from bevjax.data import loader
 from experiments.configs import bevformer, synthetic
 
 PRESETS = ("tiny", "small", "base")
@@ -61,5 +62,4 @@ def set_frames(config: ml_collections.ConfigDict, frames: int, window: int | Non
 
 def history_frames(config: ml_collections.ConfigDict) -> int:
     """History frames per training clip (clip length - 1, at least 1)."""
-    length = int(config.data.get("clip_length") or config.train.clip_length)
-    return max(length - 1, 1)
+    return max(loader.clip_length(config) - 1, 1)
