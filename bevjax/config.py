@@ -30,9 +30,20 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.backbone_style = "pytorch" if preset in ("nano", "tiny") else "caffe"
     m.backbone_out_indices = (1, 2, 3) if preset == "base" else (3,)  # 3 = C5
     m.backbone_dcn = preset in ("small", "base")  # DCNv2 in stages 3-4 (SPEC 1)
+    m.backbone_base_channels = 64  # ResNet stem width (narrower only for test fixtures)
     m.cnn_widths = (16, 32, 64, 128)  # SmallCNN stages
     m.cnn_strides = ()  # SmallCNN stride per stage (output stride = product); () = all 2
     m.fpn_levels = 4 if preset == "base" else 1
+    # The camera image inside the padding (= data.resize_hw): padded pixels are exactly 0
+    # after normalisation, as the official pipeline pads normalised images.
+    m.image_valid_hw = {
+        "nano": (126, 224),
+        "tiny": (450, 800),
+        "small": (720, 1280),
+    }.get(preset, (900, 1600))
+    # GridMask on the trained frame (the official applies it inside the model to
+    # normalised images: holes are 0; one mask per sample for all its cameras).
+    m.grid_mask_prob = 0.0 if preset == "nano" else 0.7
     # Normalisation inside the model (uint8 RGB in); caffe style is BGR with std 1.
     if m.backbone_style == "caffe":
         m.image_mean, m.image_std, m.image_bgr = (103.53, 116.28, 123.675), (1.0, 1.0, 1.0), True
@@ -83,10 +94,21 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # the queries, so this leaves 2x margin and halves the work of the dense form.
     m.sca_capacity = {"nano": 1250, "tiny": 1250, "small": 11250}.get(preset, 20000)
 
-    # History state: 'relative' recomputes CAN-bus slots 0:7 and 16:18 from the poses,
-    # 'reference' uses frame['can_bus'] as given. Reset where the scene changes, the time
-    # gap exceeds max_time_gap (s) or the pose jumps more than these bounds.
+    # History state: 'relative' recomputes CAN-bus slots 0:7 and 16:18 from the poses;
+    # 'reference' is the official layout: the data gives absolute values (ego translation,
+    # quaternion, patch angle; bevjax.data.common.reference_can_bus_vectors) and the model
+    # turns [0:3] and [17] into deltas to the previous frame (model.reference_can_bus).
+    # Reset where the scene changes, the time gap exceeds max_time_gap (s) or the pose
+    # jumps more than these bounds.
     m.can_bus_mode = "relative"
+    # How the previous BEV is brought onto the current grid: 'exact' (SE(3) warp of the
+    # BEV frames, any grid) or 'reference' (the official approximation, needed for
+    # official checkpoints: rotation by can_bus[17] about the fixed pixel rotate_center
+    # with nearest sampling, plus a shift of the history's TSA reference points; needs
+    # can_bus_mode 'reference' and the nuScenes LIDAR_TOP BEV frame).
+    m.history_alignment = "exact"
+    m.rotate_center = (100.0, 100.0)  # (col, row) pixel; the official default for every grid
+    m.legacy_shift = False  # the 2022 release (68e6af5) shifts both TSA halves
     m.max_time_gap = 2.0
     m.max_pose_jump_m = 20.0
     m.max_pose_jump_deg = 45.0
@@ -115,8 +137,11 @@ def _data_config(preset: str) -> ml_collections.ConfigDict:
     d.random_scale = (1.0, 1.0)  # extra random rescale of the whole clip (then crop/pad)
     d.flip_prob = 0.0  # horizontal flip of the whole rig, per clip (the reference: none)
     d.photometric = preset != "nano"  # PhotoMetricDistortion on every frame (reference)
-    d.grid_mask_prob = 0.0 if preset == "nano" else 0.7  # GridMask on the trained frame
     d.clip_length = 0  # 0: config.train.clip_length
+    # 'bevjax': T - 1 history frames drawn from the previous `clip_window` keyframes of the
+    # scene; 'reference': the official rule, T - 1 of the previous T dataset indices
+    # (frames of another scene reset the history).
+    d.clip_sampling = "bevjax"
     d.clip_window = 4  # history drawn from the previous 4 keyframes (SPEC 5)
     d.max_gt = 64 if preset == "nano" else 160  # GT boxes padded to this count
     d.max_gt_eval = 0  # 0: the largest count in the batch

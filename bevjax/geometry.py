@@ -522,6 +522,74 @@ def align_history(
     return aligned.astype(prev_bev.dtype)
 
 
+def reference_rotate_history(
+    prev_bev: jax.Array,
+    angle_deg: jax.Array,
+    bev_hw: tuple[int, int],
+    rotate_center: Sequence[float] = (100.0, 100.0),
+) -> jax.Array:
+    """The official history alignment's rotation (SPEC 9; a compatibility switch).
+
+    The official code rotates the previous BEV image [C, H, W] by can_bus[17] degrees with
+    torchvision `rotate(angle, center=rotate_center)`: nearest sampling, zero fill, about
+    the fixed pixel `rotate_center` = (col, row) (100, 100), which is the grid centre only
+    for a 200 x 200 BEV. Output cell (col c, row r) copies the source cell
+    rint(M ((c + .5, r + .5) - centre) + centre - .5), M = [[cos t, -sin t], [sin t, cos t]],
+    t = radians(angle), rint rounding half to even; sources outside the grid give 0.
+    Unbatched: vmap for a batch.
+
+    Args:
+      prev_bev: `[H*W, C]` previous BEV, flat index row * W + col.
+      angle_deg: `[]` rotation in degrees (can_bus[17], the yaw change).
+      bev_hw: (H, W), static.
+      rotate_center: (col, row) pixel of the rotation.
+    Returns:
+      `[H*W, C]` the rotated map, dtype of `prev_bev`.
+    """
+    bev_h, bev_w = int(bev_hw[0]), int(bev_hw[1])
+    _check_grid(bev_h, bev_w)
+    _check_shape("prev_bev", prev_bev, (bev_h * bev_w, None))
+    theta = jnp.deg2rad(jnp.asarray(angle_deg, jnp.float32))
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    rows, cols = np.meshgrid(np.arange(bev_h), np.arange(bev_w), indexing="ij")
+    centre = np.asarray(rotate_center, np.float32)
+    # Offsets from the centre are exact in float32 (small half-integers).
+    dx = jnp.asarray((cols.reshape(-1) + 0.5 - centre[0]).astype(np.float32))
+    dy = jnp.asarray((rows.reshape(-1) + 0.5 - centre[1]).astype(np.float32))
+    src_col = jnp.round(cos * dx - sin * dy + (centre[0] - 0.5)).astype(jnp.int32)
+    src_row = jnp.round(sin * dx + cos * dy + (centre[1] - 0.5)).astype(jnp.int32)
+    inside = (src_col >= 0) & (src_col < bev_w) & (src_row >= 0) & (src_row < bev_h)
+    index = jnp.where(inside, src_row * bev_w + src_col, 0)
+    rotated = jnp.take(prev_bev, index, axis=0)
+    return jnp.where(inside[:, None], rotated, jnp.zeros((), prev_bev.dtype))
+
+
+def reference_history_shift(
+    can_bus: jax.Array, bev_hw: tuple[int, int], pc_range: Sequence[float] = PC_RANGE
+) -> jax.Array:
+    """The official shift of the history's TSA reference points (SPEC 9), `[2]` float32.
+
+    From the official can_bus (translation delta in the world frame in [0:2], absolute yaw
+    in radians in [16]): bev_angle = yaw - atan2(dy, dx) (degrees), shift = (|d| sin
+    bev_angle / grid_w / W, |d| cos bev_angle / grid_h / H) with grid = extent / cells,
+    i.e. (-left / extent_x, forward / extent_y) for an ego-frame motion (forward, left):
+    the nuScenes LIDAR_TOP axes (x right, y forward) are assumed. Unbatched.
+    """
+    bev_h, bev_w = int(bev_hw[0]), int(bev_hw[1])
+    x_min, y_min, _, x_max, y_max, _ = _check_range(pc_range)
+    grid_y, grid_x = (y_max - y_min) / bev_h, (x_max - x_min) / bev_w
+    can_bus = jnp.asarray(can_bus, jnp.float32)
+    dx, dy, yaw = can_bus[0], can_bus[1], can_bus[16]
+    length = jnp.sqrt(dx * dx + dy * dy)
+    bev_angle = yaw - jnp.arctan2(dy, dx)  # radians (the official goes through degrees)
+    return jnp.stack(
+        [
+            length * jnp.sin(bev_angle) / grid_x / bev_w,
+            length * jnp.cos(bev_angle) / grid_y / bev_h,
+        ]
+    )
+
+
 # ---------------------------------------------------------------------- box code
 def encode_boxes(boxes: jax.Array) -> jax.Array:
     """9-value boxes -> the 10-value regression code of SPEC 3.

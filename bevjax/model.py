@@ -19,6 +19,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from bevjax import geometry
 from bevjax.nn.backbone import build_backbone
@@ -38,7 +39,10 @@ class BEVState:
 
     bev [B, H*W, C] float32 previous BEV features; bev2global [B, 4, 4] float32 pose of
     the previous BEV frame; scene_id [B] int32; timestamp [B] float32 (seconds since the
-    scene start); valid [B] bool (False: no history, e.g. before the first frame).
+    scene start); valid [B] bool (False: no history, e.g. before the first frame);
+    can_bus_prev [B, 4] float32 the previous frame's can_bus[0:3] and [17] (under
+    `can_bus_mode='reference'` the absolute ego translation and yaw in degrees, from which
+    the official deltas are formed).
     """
 
     bev: jax.Array
@@ -46,6 +50,7 @@ class BEVState:
     scene_id: jax.Array
     timestamp: jax.Array
     valid: jax.Array
+    can_bus_prev: jax.Array
 
 
 class BEVFormer(nn.Module):
@@ -58,11 +63,17 @@ class BEVFormer(nn.Module):
     backbone_dcn: bool = False
     cnn_widths: tuple[int, ...] = (16, 32, 64, 128)
     cnn_strides: tuple[int, ...] = ()  # SmallCNN strides, () = 2 at every stage
+    backbone_base_channels: int = 64  # ResNet stem width (64 = the standard ResNets)
     fpn_levels: int = 1
     image_mean: tuple[float, float, float] = (123.675, 116.28, 103.53)
     image_std: tuple[float, float, float] = (58.395, 57.12, 57.375)
     image_bgr: bool = False
     image_hw: tuple[int, int] = (480, 800)
+    # The image inside the padding (top-left (h, w)); pixels outside are 0 after
+    # normalisation, as the official pipeline pads normalised images. () = no padding.
+    image_valid_hw: tuple[int, ...] = ()
+    # GridMask (official: in the model, on normalised images, training only): probability.
+    grid_mask_prob: float = 0.0
     num_cams: int = 6
     # transformer
     embed_dims: int = 256
@@ -88,6 +99,7 @@ class BEVFormer(nn.Module):
     seg_classes: int = 5
     seg_layers: int = 2
     sca_offset_init_scale: float = 1.0
+    legacy_shift: bool = False  # 2022 release: both TSA halves shifted (reference alignment)
     dtype: Any = jnp.float32
 
     def setup(self):
@@ -98,6 +110,7 @@ class BEVFormer(nn.Module):
             dcn=self.backbone_dcn,
             cnn_widths=self.cnn_widths,
             cnn_strides=self.cnn_strides,
+            base_channels=self.backbone_base_channels,
             dtype=self.dtype,
         )
         self.neck = FPN(self.embed_dims, self.fpn_levels, self.dtype)
@@ -120,6 +133,7 @@ class BEVFormer(nn.Module):
             dropout=self.dropout,
             dtype=self.dtype,
             sca_offset_init_scale=self.sca_offset_init_scale,
+            legacy_shift=self.legacy_shift,
         )
         self.head = DetectionHead(
             num_queries=self.num_queries,
@@ -148,15 +162,38 @@ class BEVFormer(nn.Module):
                 self.num_classes, self.embed_dims, self.heatmap_velocity, self.dtype
             )
 
-    def image_features(self, images: jax.Array) -> list[jax.Array]:
+    def image_features(self, images: jax.Array, train: bool = False) -> list[jax.Array]:
         """images [B, N, H, W, 3] uint8 RGB -> levels [B, N, h_l, w_l, C]."""
+        return self.backbone_features(self.normalise_images(images, train))
+
+    def normalise_images(self, images: jax.Array, train: bool = False) -> jax.Array:
+        """images [B, N, H, W, 3] uint8 RGB -> [B, N, H, W, 3] normalised (compute dtype).
+
+        Mean / std (BGR for caffe style); the padding outside `image_valid_hw` and, when
+        training, GridMask's holes (rng stream 'augment') are exactly 0 afterwards, as in
+        the official pipeline (normalise, pad with 0, GridMask on normalised images).
+        """
         batch, cams, height, width, _ = images.shape
         x = images.astype(jnp.float32)
         if self.image_bgr:
             x = x[..., ::-1]
         mean = jnp.asarray(self.image_mean, jnp.float32)[None, None, None, None, :]
         std = jnp.asarray(self.image_std, jnp.float32)[None, None, None, None, :]
-        x = ((x - mean) / std).reshape(batch * cams, height, width, 3).astype(self.dtype)
+        x = (x - mean) / std
+        if self.image_valid_hw:
+            valid_h, valid_w = self.image_valid_hw
+            inside = (np.arange(height)[:, None] < valid_h) & (np.arange(width)[None, :] < valid_w)
+            x = jnp.where(inside[None, None, :, :, None], x, 0.0)
+        if train and self.grid_mask_prob > 0:
+            keys = jax.random.split(self.make_rng("augment"), batch)
+            keep = jax.vmap(lambda k: grid_mask_keep(k, (height, width), self.grid_mask_prob))(keys)
+            x = jnp.where(keep[:, None, :, :, None], x, 0.0)
+        return x.astype(self.dtype)
+
+    def backbone_features(self, normalised: jax.Array) -> list[jax.Array]:
+        """normalised images [B, N, H, W, 3] -> FPN levels [B, N, h_l, w_l, C]."""
+        batch, cams, height, width, _ = normalised.shape
+        x = normalised.reshape(batch * cams, height, width, 3).astype(self.dtype)
         levels = self.neck(self.image_backbone(x))
         return [f.reshape(batch, cams, *f.shape[1:]) for f in levels]
 
@@ -167,10 +204,18 @@ class BEVFormer(nn.Module):
         can_bus: jax.Array,
         history: jax.Array,
         history_valid: jax.Array,
+        history_shift: jax.Array | None = None,
         train: bool = False,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """The BEV encoder alone on given FPN levels [B, N, h_l, w_l, C] (benchmarks)."""
-        return self.encoder(features, lidar2img, can_bus, history, history_valid, not train)
+        """The BEV encoder alone on given FPN levels [B, N, h_l, w_l, C]: a public entry
+        point for callers with their own image features (and the reference head)."""
+        return self.encoder(
+            features, lidar2img, can_bus, history, history_valid, history_shift, not train
+        )
+
+    def detect(self, bev: jax.Array, train: bool = False) -> tuple[jax.Array, jax.Array]:
+        """The detection head alone: bev [B, H*W, C] -> (cls_logits, box_code)."""
+        return self.head(bev, tuple(self.bev_hw), not train)
 
     def __call__(
         self,
@@ -179,11 +224,13 @@ class BEVFormer(nn.Module):
         can_bus: jax.Array,
         history: jax.Array,
         history_valid: jax.Array,
+        history_shift: jax.Array | None = None,
         train: bool = False,
         with_head: bool = True,
     ) -> dict[str, Any]:
         """images [B, N, H, W, 3] uint8, lidar2img [B, N, 4, 4], can_bus [B, 18], history
-        [B, Q, C] (already aligned), history_valid [B] bool.
+        [B, Q, C] (already aligned), history_valid [B] bool, history_shift [B, 2] or None
+        (the reference alignment's TSA shift).
 
         Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
         'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32), and with
@@ -192,9 +239,9 @@ class BEVFormer(nn.Module):
         logits per mask-decoder layer).
         """
         deterministic = not train
-        features = self.image_features(images)
+        features = self.image_features(images, train)
         bev, diagnostics = self.encoder(
-            features, lidar2img, can_bus, history, history_valid, deterministic
+            features, lidar2img, can_bus, history, history_valid, history_shift, deterministic
         )
         outputs = {"bev": bev.astype(jnp.float32), "diagnostics": diagnostics}
         if with_head:
@@ -211,11 +258,86 @@ class BEVFormer(nn.Module):
         return outputs
 
 
+def grid_mask_stripes(
+    period: jax.Array,
+    stripe: jax.Array,
+    start_h: jax.Array,
+    start_w: jax.Array,
+    image_hw: tuple[int, int],
+) -> jax.Array:
+    """The official GridMask pattern (use_h, use_w, no rotation, mode 1) as keep [H, W] bool.
+
+    On a canvas of int(1.5 H) x int(1.5 W), rows [period i + start_h, + stripe) for
+    i < canvas_h // period, and columns likewise (canvas_w // period stripes), are the
+    stripes; mode 1 keeps the stripes and zeroes the squares between them; the image is
+    the canvas' centre crop ((canvas - size) // 2 offsets).
+    """
+    height, width = image_hw
+    canvas_h, canvas_w = int(1.5 * height), int(1.5 * width)
+
+    def on_stripe(coords, start, canvas):
+        u = coords - start
+        return (u >= 0) & (u // period < canvas // period) & (u % period < stripe)
+
+    rows = jnp.arange(height) + (canvas_h - height) // 2
+    cols = jnp.arange(width) + (canvas_w - width) // 2
+    return on_stripe(rows, start_h, canvas_h)[:, None] | on_stripe(cols, start_w, canvas_w)[None]
+
+
+def grid_mask_keep(
+    key: jax.Array, image_hw: tuple[int, int], prob: float, ratio: float = 0.5
+) -> jax.Array:
+    """The official GridMask (ratio 0.5, prob 0.7 in BEVFormer) drawn from `key`: keep
+    [H, W] bool, one mask for all cameras of a sample.
+
+    With probability `prob` (the official skips when rand() > prob): period d ~ U{2, ...,
+    H - 1}, stripe l = min(max(int(d * ratio + 0.5), 1), d - 1), phases ~ U{0, ..., d - 1}
+    (`grid_mask_stripes`); otherwise everything is kept.
+    """
+    height, _ = image_hw
+    k_apply, k_d, k_h, k_w = jax.random.split(key, 4)
+    period = jax.random.randint(k_d, (), 2, height)
+    stripe = jnp.minimum(jnp.maximum((period * ratio + 0.5).astype(jnp.int32), 1), period - 1)
+    start_h = jax.random.randint(k_h, (), 0, period)
+    start_w = jax.random.randint(k_w, (), 0, period)
+    keep = grid_mask_stripes(period, stripe, start_h, start_w, image_hw)
+    return keep | (jax.random.uniform(k_apply) > prob)
+
+
+HISTORY_ALIGNMENTS = ("exact", "reference")
+CAN_BUS_MODES = ("relative", "reference")
+
+
+def check_model_config(m: ml_collections.ConfigDict) -> None:
+    """Validate the switches of `config.model` that build_model and frame_step read."""
+    if m.dtype not in _DTYPES:
+        raise ValueError(f"config.model.dtype must be one of {tuple(_DTYPES)}, got {m.dtype!r}")
+    if m.embed_dims % m.num_heads:
+        raise ValueError(
+            f"config.model.embed_dims ({m.embed_dims}) must be divisible by num_heads "
+            f"({m.num_heads})"
+        )
+    alignment = m.get("history_alignment", "exact")
+    if alignment not in HISTORY_ALIGNMENTS:
+        raise ValueError(
+            f"config.model.history_alignment must be one of {HISTORY_ALIGNMENTS}, got {alignment!r}"
+        )
+    if m.can_bus_mode not in CAN_BUS_MODES:
+        raise ValueError(
+            f"config.model.can_bus_mode must be one of {CAN_BUS_MODES}, got {m.can_bus_mode!r}"
+        )
+    if alignment == "reference" and m.can_bus_mode != "reference":
+        raise ValueError(
+            "config.model.history_alignment='reference' reads the official can_bus (world "
+            "translation delta, absolute yaw, yaw delta in degrees): set "
+            "config.model.can_bus_mode='reference' too"
+        )
+
+
 def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
     """The BEVFormer module of `config.model` (plain fields only)."""
     m = config.model
-    if m.dtype not in _DTYPES:
-        raise ValueError(f"config.model.dtype must be one of {tuple(_DTYPES)}, got {m.dtype!r}")
+    check_model_config(m)
     return BEVFormer(
         backbone=m.backbone,
         backbone_style=m.backbone_style,
@@ -223,11 +345,14 @@ def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
         backbone_dcn=bool(m.backbone_dcn),
         cnn_widths=tuple(m.cnn_widths),
         cnn_strides=tuple(m.get("cnn_strides", ())),
+        backbone_base_channels=int(m.get("backbone_base_channels", 64)),
         fpn_levels=int(m.fpn_levels),
         image_mean=tuple(m.image_mean),
         image_std=tuple(m.image_std),
         image_bgr=bool(m.image_bgr),
         image_hw=tuple(m.image_hw),
+        image_valid_hw=tuple(m.get("image_valid_hw", ())),
+        grid_mask_prob=float(m.get("grid_mask_prob", 0.0)),
         num_cams=int(m.num_cams),
         embed_dims=int(m.embed_dims),
         num_heads=int(m.num_heads),
@@ -252,6 +377,7 @@ def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
         seg_classes=int(m.get("seg_classes", 5)),
         seg_layers=int(m.get("seg_layers", 2)),
         sca_offset_init_scale=float(m.get("sca_offset_init_scale", 1.0)),
+        legacy_shift=bool(m.get("legacy_shift", False)),
         dtype=_DTYPES[m.dtype],
     )
 
@@ -267,6 +393,7 @@ def init_state(config: ml_collections.ConfigDict, batch_size: int) -> BEVState:
         scene_id=jnp.full((batch_size,), -1, jnp.int32),
         timestamp=jnp.zeros((batch_size,), jnp.float32),
         valid=jnp.zeros((batch_size,), bool),
+        can_bus_prev=jnp.zeros((batch_size, 4), jnp.float32),
     )
 
 
@@ -334,6 +461,56 @@ def relative_can_bus(
     return jnp.where(continues[:, None], can_bus, 0.0)
 
 
+def reference_can_bus(
+    can_bus: jax.Array, can_bus_prev: jax.Array, continues: jax.Array
+) -> jax.Array:
+    """The official can_bus [B, 18] from the dataset's absolute one (SPEC 9): [0:3] becomes
+    the ego translation since the previous frame (world frame) and [17] the yaw change in
+    degrees (previous values in `can_bus_prev` [B, 4] = [0:3] and [17]); both are 0 where
+    the sequence does not continue, as the official model does at a scene start. The
+    other slots (absolute quaternion, CAN-bus motion, absolute yaw in radians) pass as
+    given. The yaw change is not wrapped: the official MLP sees +-358 at the 0/360 wrap.
+    """
+    keep = continues[:, None]
+    delta_pos = jnp.where(keep, can_bus[:, 0:3] - can_bus_prev[:, 0:3], 0.0)
+    delta_yaw = jnp.where(keep, can_bus[:, 17:18] - can_bus_prev[:, 3:4], 0.0)
+    return jnp.concatenate([delta_pos, can_bus[:, 3:17], delta_yaw], axis=-1)
+
+
+def history_for_frame(
+    bev: jax.Array,
+    prev_bev2global: jax.Array,
+    cur_bev2global: jax.Array,
+    can_bus: jax.Array,
+    config: ml_collections.ConfigDict,
+) -> tuple[jax.Array, jax.Array]:
+    """The previous BEV [B, Q, C] brought onto the current grid, and the TSA shift [B, 2].
+
+    'exact' (default): the SE(3) warp `geometry.align_history` between the two BEV frames,
+    shift 0. 'reference': the official approximation, rotation of the previous BEV by
+    can_bus[17] degrees about `rotate_center` (nearest) and the shift of the history's
+    reference points from can_bus (`geometry.reference_rotate_history` /
+    `reference_history_shift`). `align_history=False` (paper ablation A): as stored, no
+    shift. `can_bus` is the model's (official layout in reference mode).
+    """
+    m = config.model
+    bev_hw, pc_range = tuple(m.bev_hw), tuple(m.pc_range)
+    no_shift = jnp.zeros((bev.shape[0], 2), jnp.float32)
+    if not m.align_history:
+        return bev, no_shift
+    if m.get("history_alignment", "exact") == "reference":
+        center = tuple(float(c) for c in m.get("rotate_center", (100.0, 100.0)))
+        rotated = jax.vmap(
+            lambda b, angle: geometry.reference_rotate_history(b, angle, bev_hw, center)
+        )(bev, can_bus[:, 17])
+        shift = jax.vmap(lambda c: geometry.reference_history_shift(c, bev_hw, pc_range))(can_bus)
+        return rotated, shift
+    aligned = jax.vmap(lambda b, prev, cur: geometry.align_history(b, prev, cur, bev_hw, pc_range))(
+        bev, prev_bev2global, cur_bev2global
+    )
+    return aligned, no_shift
+
+
 def _prepare_frame(frame: dict[str, Any]) -> dict[str, jax.Array]:
     """The model's keys with device dtypes (geometry float32)."""
     missing = [k for k in FRAME_KEYS if k not in frame]
@@ -374,31 +551,25 @@ def frame_step(
     m = config.model
     model = build_model(config)
     frame = _prepare_frame(frame)
-    if train and m.dropout > 0 and rng is None:
-        raise ValueError("frame_step(train=True) needs rng (dropout is on)")
+    if train and (m.dropout > 0 or m.get("grid_mask_prob", 0.0) > 0) and rng is None:
+        raise ValueError("frame_step(train=True) needs rng (dropout or GridMask is on)")
 
     continues = scene_continues(state, frame, config)
     if not m.temporal:
         continues = jnp.zeros_like(continues)
-    if m.align_history:
-        bev_hw = tuple(m.bev_hw)
-        history = jax.vmap(
-            lambda bev, prev, cur: geometry.align_history(bev, prev, cur, bev_hw, tuple(m.pc_range))
-        )(state.bev, state.bev2global, frame["bev2global"])
-    else:
-        history = state.bev
     if m.can_bus_mode == "relative":
         can_bus = relative_can_bus(
             frame["can_bus"], state.bev2global, frame["bev2global"], continues
         )
-    elif m.can_bus_mode == "reference":
-        can_bus = frame["can_bus"]
-    else:
-        raise ValueError(
-            f"config.model.can_bus_mode must be 'relative' or 'reference', got {m.can_bus_mode!r}"
-        )
+    else:  # 'reference' (check_model_config has validated the mode)
+        can_bus = reference_can_bus(frame["can_bus"], state.can_bus_prev, continues)
+    history, history_shift = history_for_frame(
+        state.bev, state.bev2global, frame["bev2global"], can_bus, config
+    )
 
-    rngs = {"dropout": rng} if (train and rng is not None) else {}
+    rngs = {}
+    if train and rng is not None:  # dropout keeps `rng` itself; GridMask gets its own stream
+        rngs = {"dropout": rng, "augment": jax.random.fold_in(rng, 0x6D61736B)}
     outputs = model.apply(
         variables,
         frame["images"],
@@ -406,6 +577,7 @@ def frame_step(
         can_bus,
         history,
         continues,
+        history_shift,
         train=train,
         with_head=with_head,
         rngs=rngs,
@@ -417,6 +589,7 @@ def frame_step(
         scene_id=frame["scene_id"],
         timestamp=frame["timestamp"],
         valid=jnp.ones_like(state.valid),
+        can_bus_prev=frame["can_bus"][:, jnp.array([0, 1, 2, 17])],
     )
     return outputs, new_state
 
@@ -466,8 +639,11 @@ def encode_clip(
 def param_labels(params: Any) -> Any:
     """Same-structure pytree of 'frozen' | 'backbone' | 'head' for the optimiser.
 
-    'frozen': ResNet stem (conv1, bn1) and stage 1 (layer1_*), frozen in SPEC 1; the
-    small CNN of nano trains from scratch, so nothing of it is frozen. 'backbone': the
+    'frozen': ResNet stem (conv1, bn1), stage 1 (layer1_*) and every BatchNorm scale and
+    bias (the official `frozen_stages=1`, `norm_cfg=dict(requires_grad=False)`,
+    `norm_eval=True`: BN never trains; its running statistics are never updated either,
+    they live in 'batch_stats'); the small CNN of nano trains from scratch (GroupNorm), so
+    nothing of it is frozen. 'backbone': the
     rest of the image backbone (lr x 0.1). 'head': everything else (neck, encoder, head).
     """
 
@@ -482,6 +658,8 @@ def param_labels(params: Any) -> Any:
         position = keys.index("image_backbone") + 1
         inner = keys[position] if position < len(keys) else ""
         if is_resnet and (inner in ("conv1", "bn1") or inner.startswith("layer1_")):
+            return "frozen"
+        if is_resnet and any(k.startswith("bn") or k == "downsample_bn" for k in keys[position:]):
             return "frozen"
         return "backbone"
 

@@ -74,10 +74,6 @@ def test_crop_pad_and_photometric_shapes(rng):
     assert cropped["lidar2img"][0, 0, 2] == pytest.approx(50.0 - 7.0)
     photo = T.photometric_distortion(frame, np.random.default_rng(1))
     assert photo["images"].shape == frame["images"].shape and photo["images"].dtype == np.uint8
-    masked = T.grid_mask(frame, np.random.default_rng(2), prob=1.0)
-    zero = np.all(masked["images"] == 0, axis=-1)
-    assert np.all(zero == zero[:1])  # one mask for all cameras
-    assert 0.05 < zero.mean() < 0.6
     flipped = T.flip_rig(frame, mirror_axis=1, permute_cameras=False)
     np.testing.assert_array_equal(flipped["images"], frame["images"][:, :, ::-1])
     np.testing.assert_allclose(flipped["gt_boxes"][:, 1], -frame["gt_boxes"][:, 1])
@@ -105,8 +101,32 @@ def test_filter_and_pad_gt():
     np.testing.assert_array_equal(out["gt_labels"], [0, 3, -1, -1])  # out of range, no points
     np.testing.assert_array_equal(out["gt_boxes"][0, 7:], [0, 0])  # NaN velocity -> 0
     assert out["gt_count"] == 2 and out["gt_boxes"].shape == (4, 9)
+    assert out["gt_truncated"] == 0 and out["gt_truncated"].dtype == np.int32
     nearest = loader.filter_and_pad_gt(frame, 1, keep_empty=True)
     np.testing.assert_array_equal(nearest["gt_labels"], [0])
+
+
+def test_max_gt_truncation_is_counted_and_keeps_the_nearest():
+    # Six boxes in range (one more out of range, one without points), max_gt = 3.
+    xy = np.array([[30, 0], [2, 1], [-40, 5], [0, -4], [60, 0], [10, 10], [0, 3], [1, 1]])
+    boxes = np.zeros((len(xy), 9), np.float32)
+    boxes[:, :2] = xy
+    frame = {
+        "gt_boxes": boxes,
+        "gt_labels": np.arange(len(xy), dtype=np.int32),
+        "gt_num_pts": np.array([1, 1, 1, 1, 1, 1, 1, 0], np.int32),
+    }
+    out = loader.filter_and_pad_gt(frame, 3, keep_empty=False)
+    # In range with points: 0, 1, 2, 3, 5, 6; nearest three: 1 (2.2 m), 6 (3 m), 3 (4 m).
+    np.testing.assert_array_equal(out["gt_labels"], [1, 3, 6])
+    assert out["gt_count"] == 3 and out["gt_truncated"] == 3
+    assert out["gt_truncated"].dtype == np.int32
+    # Boxes dropped by the range or point filters are not truncation.
+    wide = loader.filter_and_pad_gt(frame, 8, keep_empty=False)
+    assert wide["gt_count"] == 6 and wide["gt_truncated"] == 0
+    with_empty = loader.filter_and_pad_gt(frame, 3, keep_empty=True)
+    np.testing.assert_array_equal(with_empty["gt_labels"], [1, 6, 7])  # box 7: 1.4 m
+    assert with_empty["gt_truncated"] == 4
 
 
 # ------------------------------------------------------------------ loader
@@ -122,7 +142,6 @@ def config(tmp_path_factory):
     c.data.image_hw = (64, 128)
     c.data.max_gt = 16
     c.data.photometric = True
-    c.data.grid_mask_prob = 0.5
     c.data.flip_prob = 0.5
     c.data.random_scale = (0.9, 1.1)
     c.train.batch_size = 2
@@ -148,6 +167,8 @@ def test_loader_batches_are_deterministic_and_resumable(config):
     assert b["lidar2img"].shape == (2, 3, 6, 4, 4) and b["lidar2img"].dtype == np.float32
     assert b["gt_boxes"].shape == (2, 3, 16, 9) and b["gt_labels"].dtype == np.int32
     assert b["valid"].shape == (2, 3) and b["bev2global"].dtype == np.float32
+    assert b["gt_truncated"].shape == (2, 3) and b["gt_truncated"].dtype == np.int32
+    assert np.all(b["gt_truncated"][b["gt_count"] < 16] == 0)  # only a full frame truncates
     # Scene ids of the real frames of a clip agree; padding frames carry -1.
     for row_scene, row_valid in zip(b["scene_id"], b["valid"], strict=True):
         assert len(set(row_scene[row_valid].tolist())) == 1
@@ -203,6 +224,7 @@ def test_eval_iterator_streams_every_frame_once(config):
         assert batch["images"].shape[:2] == (2, 6) and batch["valid"].shape == (2,)
         seen.extend(batch["frame_index"][batch["valid"]].tolist())
         assert batch["bev2global"].dtype == np.float64 and batch["sample_token"].shape == (2,)
+        np.testing.assert_array_equal(batch["gt_truncated"], [0, 0])  # padded to the largest
         device, host = loader.split_host_keys(batch)
         assert "sample_token" not in device and device["bev2global"].dtype == np.float32
     assert sorted(seen) == list(range(len(source)))

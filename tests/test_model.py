@@ -97,6 +97,7 @@ def random_state(config, rng, batch, valid=True, clip=None):
         scene_id=jnp.zeros((batch,), jnp.int32),
         timestamp=jnp.zeros((batch,), jnp.float32) - 0.5,
         valid=jnp.full((batch,), valid),
+        can_bus_prev=jnp.zeros((batch, 4), jnp.float32),
     )
 
 

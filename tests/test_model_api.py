@@ -59,15 +59,21 @@ def test_tiny_small_base_parameter_counts():
     assert "batch_stats" in abstract_variables("tiny")
 
 
-def test_param_labels_freeze_stem_and_stage_one():
+def test_param_labels_freeze_stem_stage_one_and_every_batchnorm():
+    # The official configs: frozen_stages=1, BN requires_grad=False and norm_eval=True.
     params = abstract_variables("tiny")["params"]
     labels = param_labels(params)
     backbone = labels["image_backbone"]
     assert set(jax.tree.leaves(backbone["conv1"])) == {"frozen"}
     assert set(jax.tree.leaves(backbone["bn1"])) == {"frozen"}
     assert set(jax.tree.leaves(backbone["layer1_2"])) == {"frozen"}
-    assert set(jax.tree.leaves(backbone["layer2_0"])) == {"backbone"}
-    assert set(jax.tree.leaves(backbone["layer4_2"])) == {"backbone"}
+    for block in ("layer2_0", "layer4_2"):
+        for name, sub in backbone[block].items():
+            want = "frozen" if name.startswith("bn") or name == "downsample_bn" else "backbone"
+            assert set(jax.tree.leaves(sub)) == {want}, (block, name)
+    assert "downsample_bn" in backbone["layer2_0"]
+    small = param_labels(abstract_variables("small")["params"])["image_backbone"]
+    assert set(jax.tree.leaves(small["layer3_0"]["conv2"])) == {"backbone"}  # DCNv2 trains
     for module in ("neck", "encoder", "head"):
         assert set(jax.tree.leaves(labels[module])) == {"head"}
     # The nano CNN trains from scratch: nothing frozen.

@@ -166,12 +166,15 @@ def test_temporal_self_attention_matches_loop_reference():
     query = r.normal(size=(B, Q, C)).astype(np.float32)
     pos = r.normal(size=(Q, C)).astype(np.float32)
     history = r.normal(size=(B, Q, C)).astype(np.float32)
-    ref = r.uniform(size=(Q, 2)).astype(np.float32)
+    current = r.normal(size=(B, Q, C)).astype(np.float32)  # the encoder's input query
+    # Per-queue reference points (the history half carries the reference shift).
+    ref = r.uniform(size=(B, 2, Q, 2)).astype(np.float32)
     for offsets_from in ("query_and_history", "query"):
         module = attention.TemporalSelfAttention(C, HEADS, points, offsets_from, dropout=0.0)
-        variables = module.init(jax.random.key(0), query, pos, history, ref, (BEV_H, BEV_W))
+        args = (query, pos, history, current, ref, (BEV_H, BEV_W))
+        variables = module.init(jax.random.key(0), *args)
         variables = perturbed(variables, 3)
-        out = module.apply(variables, query, pos, history, ref, (BEV_H, BEV_W))
+        out = module.apply(variables, *args)
 
         p = as_np(variables["params"])
         q64, h64 = query.astype(np.float64), history.astype(np.float64)
@@ -181,16 +184,18 @@ def test_temporal_self_attention_matches_loop_reference():
         weights = softmax_np(
             dense_np(p["attention_weights"], source).reshape(B, Q, HEADS, 2, points)
         )
-        values = [dense_np(p["value_proj"], h64), dense_np(p["value_proj"], q64)]
+        # Queue 0 reads the history, queue 1 the given current value (not the query).
+        values = [dense_np(p["value_proj"], h64), dense_np(p["value_proj"], current)]
         dh = C // HEADS
         expected = np.zeros((B, Q, C))
         for b in range(B):
             for q in range(Q):
                 for h in range(HEADS):
                     sl = slice(h * dh, (h + 1) * dh)
-                    for queue in range(2):  # 0 = history, 1 = current query; averaged
+                    for queue in range(2):  # 0 = history, 1 = current value; averaged
                         for pt in range(points):
-                            loc = ref[q] + offsets[b, q, h, queue, pt] / np.array([BEV_W, BEV_H])
+                            step = offsets[b, q, h, queue, pt] / np.array([BEV_W, BEV_H])
+                            loc = ref[b, queue, q] + step
                             sample = bilinear_np(values[queue][b, :, sl], BEV_H, BEV_W, loc)
                             expected[b, q, sl] += 0.5 * weights[b, q, h, queue, pt] * sample
         expected = dense_np(p["output_proj"], expected) + q64

@@ -23,6 +23,7 @@ from bevjax.data.common import (
     CAMERA_NAMES,
     CLASS_NAMES,
     DataFormatError,
+    check_can_bus_layout,
 )
 
 __all__ = [
@@ -73,6 +74,8 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     masks on the model's grid (`synthetic.SegmentationSource`); other sources have none
     (nuScenes map rasters are not read yet), so a seg model trains only on the synthetic
     world but evaluates / predicts anywhere (without IoU).
+    Every source fills `can_bus` in the layout `config.model.can_bus_mode` names
+    ('relative' | 'reference', default 'relative'; see `common.CAN_BUS_LAYOUTS`).
     """
     data = config.data
     kind = data.source
@@ -81,6 +84,7 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     root = data.root
     model = config.get("model", ml_collections.ConfigDict())
     seg_head = bool(model.get("seg_head", False))
+    can_bus_layout = check_can_bus_layout(model.get("can_bus_mode", "relative"))
     if not root and kind == "synthetic":
         syn = data.synthetic
         root = os.path.join(
@@ -103,7 +107,13 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
                 syn.seed,
                 formats=tuple(syn.formats),
             )
-        source = NuScenesSource(root, SYNTHETIC_VERSION, split, bev_frame=data.bev_frame)
+        source = NuScenesSource(
+            root,
+            SYNTHETIC_VERSION,
+            split,
+            bev_frame=data.bev_frame,
+            can_bus_layout=can_bus_layout,
+        )
         if seg_head:
             from bevjax.data.synthetic import SegmentationSource
 
@@ -112,7 +122,9 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     if kind == "nuscenes":
         from bevjax.data.nuscenes import NuScenesSource
 
-        return NuScenesSource(root, data.version, split, bev_frame=data.bev_frame)
+        return NuScenesSource(
+            root, data.version, split, bev_frame=data.bev_frame, can_bus_layout=can_bus_layout
+        )
     from bevjax.data import splits as splits_lib
     from bevjax.data.mcap_io import McapSource
 
@@ -128,5 +140,8 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
         paths = [directory]
     mcap_frame = "ego" if data.bev_frame == "ego" else "lidar"
     return McapSource(
-        paths, bev_frame=mcap_frame, allow_truncated=data.get("allow_truncated", False)
+        paths,
+        bev_frame=mcap_frame,
+        allow_truncated=data.get("allow_truncated", False),
+        can_bus_layout=can_bus_layout,
     )

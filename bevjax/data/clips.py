@@ -1,15 +1,24 @@
 """Clip sampling (SPEC 5): which frames make a training clip or an evaluation stream.
 
-A source's frames are grouped by scene and in time order (`scene_ids [F]`). Clips never
-cross a scene boundary.
+A source's frames are grouped by scene and in time order (`scene_ids [F]`). Two ways to
+draw a training clip (`CLIP_SAMPLINGS`, `config.data.clip_sampling`), both returning frame
+indices `[T]` (the last one the current frame) and `valid [T]`; the loader gives invalid
+frames `scene_id -1`, so the model's state resets at the first valid one. In both, the
+valid frames are the last ones, of one scene, in time order (non-decreasing indices).
 
-- `training_clip`: the current frame t plus `length - 1` frames drawn at random (without
-  replacement) from the previous `window` keyframes of the same scene, in time order
-  (SPEC 5: length 4 = t + 3 of the previous 4). Near a scene start, where fewer than
-  `length - 1` earlier frames exist, the clip is front-padded: padding slots repeat the
-  clip's earliest frame and are marked invalid (`valid False`); the loader gives them
-  `scene_id -1`, so a model that resets its state on a scene change starts afresh at the
-  first real frame.
+- `training_clip` ('bevjax'): never crosses a scene boundary: the current frame t plus
+  `length - 1` frames drawn at random (without replacement) from the previous `window`
+  keyframes of the same scene, in time order (SPEC 5: length 4 = t + 3 of the previous
+  4). Near a scene start, where fewer than `length - 1` earlier frames exist, the clip is
+  front-padded: padding slots repeat the clip's earliest frame and are marked invalid
+  (`valid False`); the loader gives them `scene_id -1`, so a model that resets its state
+  on a scene change starts afresh at the first real frame.
+- `reference_training_clip` ('reference'): the official
+  `CustomNuScenesDataset.prepare_train_data`: the T raw indices before t less one
+  dropped at random, in order, then t; each index clamped to >= 0, so near the
+  dataset start an index repeats (valid: real frames of the same scene, as the official
+  queue keeps them with its history on). Indices of another scene stay in the clip,
+  invalid, as the official `union2one` resets the history where the scene changes.
 - `evaluation_lanes`: every frame exactly once, each scene in time order, scenes dealt to
   `num_lanes` parallel streams (batch rows) so a streaming model keeps its state per row.
 """
@@ -17,6 +26,8 @@ cross a scene boundary.
 from __future__ import annotations
 
 import numpy as np
+
+CLIP_SAMPLINGS = ("bevjax", "reference")
 
 
 def scene_starts(scene_ids: np.ndarray) -> np.ndarray:
@@ -57,6 +68,31 @@ def training_clip(
     pad = length - len(frames)
     valid = np.concatenate([np.zeros(pad, bool), np.ones(len(frames), bool)])
     frames = np.concatenate([np.full(pad, frames[0], np.int64), frames])
+    return frames, valid
+
+
+def reference_training_clip(
+    index: int, scene_starts_: np.ndarray, rng: np.random.Generator, length: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices `[length]` and `valid [length]` as the official queue sampling.
+
+    The official queue length is the clip length T (tiny 3, base 4): the raw indices
+    index - T .. index - 1 are shuffled, the first is dropped, the rest sorted, `index`
+    appended, every index clamped to >= 0. `valid` is False on frames of another scene
+    than `index`'s (a prefix; repeats from the clamp are valid). There is no window: the
+    history always comes from the previous T raw indices.
+
+    Args:
+      index: the current (trained) frame.
+      scene_starts_: `scene_starts(scene_ids)`.
+      rng: the random generator of this example (the shuffle).
+      length: T, frames per clip, the last one being `index`.
+    """
+    if length < 1:
+        raise ValueError(f"need length >= 1, got {length}")
+    queue = rng.permutation(np.arange(index - length, index, dtype=np.int64))
+    frames = np.maximum(np.concatenate([np.sort(queue[1:]), [index]]), 0).astype(np.int64)
+    valid = np.asarray(scene_starts_)[frames] == scene_starts_[index]
     return frames, valid
 
 

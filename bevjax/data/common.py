@@ -7,8 +7,11 @@ while they build their index in the main process).
 Conventions (see DESIGN.md, the frame contract):
 - boxes `[M, 9]` = x, y, z (centre), w, l, h, yaw, vx, vy in the BEV frame; the length
   axis points along (cos yaw, sin yaw);
-- the CAN-bus vector `[18]` (SPEC 2) is filled from the poses of consecutive keyframes of
-  a scene, expressed in the current BEV frame, zeros at a scene's first frame.
+- the CAN-bus vector `[18]` (SPEC 2) has two layouts (`CAN_BUS_LAYOUTS`, chosen by
+  `config.model.can_bus_mode`): 'relative' (`can_bus_vectors`, bevjax's default: motion
+  between consecutive keyframes of a scene in the current BEV frame, zeros at a scene's
+  first frame) and 'reference' (`reference_can_bus_vectors`: the absolute ego pose as the
+  official dataset fills it, before its model subtracts the previous frame).
 """
 
 from __future__ import annotations
@@ -274,3 +277,90 @@ def can_bus_vectors(
         out[f, 16] = yaw_rel
         out[f, 17] = np.degrees(yaw_rel)
     return out.astype(np.float32)
+
+
+CAN_BUS_LAYOUTS = ("relative", "reference")
+
+
+def check_can_bus_layout(layout: str) -> str:
+    """`layout` if it is one of `CAN_BUS_LAYOUTS`; a ValueError naming them otherwise."""
+    if layout not in CAN_BUS_LAYOUTS:
+        raise ValueError(f"can_bus_layout must be one of {CAN_BUS_LAYOUTS}, got {layout!r}")
+    return layout
+
+
+def quaternion_yaw(quaternions_wxyz: np.ndarray) -> np.ndarray:
+    """Yaw `[...]` (radians, in (-pi, pi]) of the x axis rotated by `[..., 4]` (w, x, y, z).
+
+    The nuScenes devkit's `quaternion_yaw`: v = R(q) (1, 0, 0), yaw = arctan2(v_y, v_x).
+    Written from the quaternion directly (R(q) e_x = (w^2 + x^2 - y^2 - z^2,
+    2 (xy + wz), 2 (xz - wy)) / |q|^2), so a non-unit quaternion gives the yaw of its
+    normalised rotation, as the devkit's normalising `rotation_matrix` does.
+    """
+    q = np.asarray(quaternions_wxyz, np.float64)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.arctan2(2.0 * (x * y + w * z), w * w + x * x - y * y - z * z)
+
+
+def reference_can_bus_vectors(translations: np.ndarray, quaternions_wxyz: np.ndarray) -> np.ndarray:
+    """The 18-value CAN-bus vector of every keyframe in the official layout (SPEC 9).
+
+    What the official `CustomNuScenesDataset.get_data_info` hands its model, before the
+    model (`union2one` / `forward_test`) turns [0:3] and [17] into differences with the
+    previous frame of the scene; the bevjax model does that subtraction in the graph from
+    its explicit state, so the host keeps every slot absolute:
+      [0:3]   ego2global translation (world frame, metres), as given;
+      [3:7]   ego2global rotation quaternion (w, x, y, z), exactly as given (not
+              normalised, sign kept);
+      [7:16]  zeros: the official pipeline puts acceleration, rotation rate and velocity
+              of the nuScenes CAN-bus expansion's 'pose' messages here; that expansion is
+              not read yet;
+      [16]    patch angle in radians: [17] / 180 * pi;
+      [17]    patch angle in degrees: the devkit yaw of the quaternion (`quaternion_yaw`)
+              in degrees, + 360 where negative, so in [0, 360).
+    The host keeps float64: the loader hands float32 to the device (`_device_frame`),
+    where an absolute world translation of up to ~2 km resolves to ~1e-4 m (float32
+    spacing 1.2e-4 m between 1024 and 2048 m), a few 1e-4 m on the difference.
+
+    Args:
+      translations: `[F, 3]` ego2global translations (world frame, metres).
+      quaternions_wxyz: `[F, 4]` ego2global rotations (w, x, y, z).
+    Returns:
+      `[F, 18] float64`.
+    """
+    t = np.asarray(translations, np.float64)
+    q = np.asarray(quaternions_wxyz, np.float64)
+    if t.ndim != 2 or t.shape[1] != 3:
+        raise ValueError(f"translations must have shape [F, 3], got {list(t.shape)}")
+    if q.shape != (len(t), 4):
+        raise ValueError(
+            f"quaternions_wxyz must have shape [F, 4] = {[len(t), 4]}, got {list(q.shape)}"
+        )
+    degrees = np.degrees(quaternion_yaw(q))
+    degrees = np.where(degrees < 0, degrees + 360.0, degrees)
+    out = np.zeros((len(t), 18), np.float64)
+    out[:, 0:3] = t
+    out[:, 3:7] = q
+    out[:, 16] = degrees / 180.0 * np.pi
+    out[:, 17] = degrees
+    return out
+
+
+def can_bus_in_layout(
+    layout: str,
+    *,
+    bev2global: np.ndarray,
+    timestamps: np.ndarray,
+    scene_ids: np.ndarray,
+    ego_translations: np.ndarray,
+    ego_quaternions_wxyz: np.ndarray,
+) -> np.ndarray:
+    """`[F, 18]` CAN-bus vectors of a source's frames in `layout` (see `CAN_BUS_LAYOUTS`).
+
+    'relative': `can_bus_vectors(bev2global [F, 4, 4], timestamps [F], scene_ids [F])`,
+    float32; 'reference': `reference_can_bus_vectors(ego_translations [F, 3],
+    ego_quaternions_wxyz [F, 4])`, float64.
+    """
+    if check_can_bus_layout(layout) == "relative":
+        return can_bus_vectors(bev2global, timestamps, scene_ids)
+    return reference_can_bus_vectors(ego_translations, ego_quaternions_wxyz)

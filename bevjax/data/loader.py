@@ -4,24 +4,34 @@ Training (`make_train_loader`): a `grain.python.DataLoader` over the source's fr
 shuffled by seed, sharded per host, repeated forever. Each record (a current frame) is
 turned into a clip in a worker process (`ClipTransform`, a grain RandomMap: the history
 frames of SPEC 5, decoding, the transforms, GT filtering and padding), then batched.
+`config.data.clip_sampling` picks how the history is drawn (`clips.CLIP_SAMPLINGS`):
+'bevjax' (default; `clips.training_clip` over the previous `config.data.clip_window`
+keyframes of the scene) or 'reference' (`clips.reference_training_clip`, the official
+queue sampling; `clip_window` is ignored). GridMask is not applied here: the model
+applies it on the device to normalised images, as the official code does.
 `iter(loader)` is a grain `DataLoaderIterator`: `get_state()` / `set_state()` give the
 checkpointable position; the same seed gives the same batches whatever the worker count.
 
 Training batch (per host, `B = config.train.batch_size // shard_count`):
   images `[B, T, N, H, W, 3] uint8`, lidar2img `[B, T, N, 4, 4] float32`,
   bev2global `[B, T, 4, 4] float32`, can_bus `[B, T, 18] float32`,
-  timestamp `[B, T] float32`, scene_id `[B, T] int32` (-1 on clip padding),
-  valid `[B, T] bool` (False on clip padding), frame_index `[B, T] int32` (source index),
+  timestamp `[B, T] float32`, scene_id `[B, T] int32` (-1 where not valid),
+  valid `[B, T] bool` (False on clip padding and, with 'reference' sampling, on frames of
+  another scene), frame_index `[B, T] int32` (source index),
   gt_boxes `[B, T, max_gt, 9] float32` (zeros on padding; NaN velocities -> 0 as the
   reference does), gt_labels / gt_attrs / gt_visibility / gt_num_pts / gt_instance
-  `[B, T, max_gt] int32` (-1 on padding), gt_count `[B, T] int32` (boxes before padding).
+  `[B, T, max_gt] int32` (-1 on padding), gt_count `[B, T] int32` (boxes kept, before
+  padding), gt_truncated `[B, T] int32` (boxes dropped because of `max_gt`; 0 normally).
   GT is kept inside the point-cloud range (x, y) and, by default, only with >= 1 point;
-  beyond `max_gt` the nearest boxes are kept.
+  beyond `max_gt` the nearest boxes are kept and the rest counted in gt_truncated.
+  can_bus is float32 here in either layout (`config.model.can_bus_mode`); the sources
+  keep the 'reference' layout's absolute world pose in float64.
 
 Evaluation (`make_eval_iterator`): every frame once, scenes in time order, dealt to `B`
-lanes (`clips.evaluation_lanes`), yielding frame batches `[B, ...]` with `valid [B]`; it
-keeps float64 `bev2global` / `ego_translation` and `sample_token` (host keys, see
-`split_host_keys`).
+lanes (`clips.evaluation_lanes`), yielding frame batches `[B, ...]` with `valid [B]`,
+`gt_count [B]` and `gt_truncated [B]` (always 0: evaluation pads to the largest count);
+it keeps the sources' float64 `bev2global` / `ego_translation` (and the 'reference'
+can_bus) and `sample_token` (host keys, see `split_host_keys`, which casts to float32).
 """
 
 from __future__ import annotations
@@ -59,9 +69,8 @@ def prepare_frame(
     rng: np.random.Generator | None = None,
     *,
     photometric: bool = False,
-    grid_mask: bool = False,
 ) -> dict:
-    """Resize -> random scale -> crop/pad to `data.image_hw` -> flip -> photometric/GridMask.
+    """Resize -> random scale -> crop/pad to `data.image_hw` -> flip -> photometric.
 
     `data.resize_hw` (H, W) is the size every camera is resized to (None: keep);
     `data.image_hw` the padded output size (None: pad to a multiple of 32).
@@ -84,15 +93,18 @@ def prepare_frame(
         frame = T.flip_rig(frame)
     if photometric and rng is not None:
         frame = T.photometric_distortion(frame, rng)
-    if grid_mask and rng is not None:
-        frame = T.grid_mask(frame, rng, prob=data.get("grid_mask_prob", 0.7))
     return frame
 
 
 def filter_and_pad_gt(
     frame: dict, max_gt: int, *, keep_empty: bool, pc_range=PC_RANGE, nan_velocity=0.0
 ) -> dict:
-    """GT inside the (x, y) range (and with points unless `keep_empty`), padded to `max_gt`."""
+    """GT inside the (x, y) range (and with points unless `keep_empty`), padded to `max_gt`.
+
+    Beyond `max_gt` the boxes nearest the BEV origin (x, y) are kept, in their order;
+    `gt_count` is the number kept, `gt_truncated` the number dropped for `max_gt` (boxes
+    outside the range or without points are not counted).
+    """
     boxes = np.asarray(frame["gt_boxes"], np.float32)
     keep = (
         (boxes[:, 0] >= pc_range[0])
@@ -103,7 +115,8 @@ def filter_and_pad_gt(
     if not keep_empty and "gt_num_pts" in frame:
         keep &= np.asarray(frame["gt_num_pts"]) > 0
     idx = np.flatnonzero(keep)
-    if len(idx) > max_gt:
+    truncated = max(len(idx) - max_gt, 0)
+    if truncated:
         distance = np.hypot(boxes[idx, 0], boxes[idx, 1])
         idx = np.sort(idx[np.argsort(distance, kind="stable")[:max_gt]])
     out = dict(frame)
@@ -119,6 +132,7 @@ def filter_and_pad_gt(
             values[: len(idx)] = np.asarray(frame[key])[idx]
         out[key] = values
     out["gt_count"] = np.int32(len(idx))
+    out["gt_truncated"] = np.int32(truncated)
     return out
 
 
@@ -160,28 +174,41 @@ class _FrameIndices:
 
 
 class ClipTransform(grain.RandomMapTransform):
-    """Frame index -> training clip `[T, ...]` (runs in grain worker processes)."""
+    """Frame index -> training clip `[T, ...]` (runs in grain worker processes).
+
+    `data.clip_sampling` ('bevjax' | 'reference', see `clips`) picks the history; `window`
+    is used by 'bevjax' only.
+    """
 
     def __init__(self, source, data: ml_collections.ConfigDict, length: int, window: int):
         self.source = source
         self.data = ml_collections.ConfigDict(data.to_dict())  # picklable snapshot
         self.length = length
         self.window = window
+        self.sampling = data.get("clip_sampling", "bevjax")
+        if self.sampling not in clips_lib.CLIP_SAMPLINGS:
+            raise ValueError(
+                f"config.data.clip_sampling must be one of {clips_lib.CLIP_SAMPLINGS}, "
+                f"got {self.sampling!r}"
+            )
         self.starts = clips_lib.scene_starts(source.scene_ids)
 
     def random_map(self, index: int, rng: np.random.Generator) -> dict:
-        frames, valid = clips_lib.training_clip(index, self.starts, rng, self.length, self.window)
+        if self.sampling == "reference":
+            frames, valid = clips_lib.reference_training_clip(index, self.starts, rng, self.length)
+        else:
+            frames, valid = clips_lib.training_clip(
+                index, self.starts, rng, self.length, self.window
+            )
         settings = augment_settings(self.data, rng)
         out = []
-        for t, (f, ok) in enumerate(zip(frames, valid, strict=True)):
-            last = t == len(frames) - 1
+        for f, ok in zip(frames, valid, strict=True):
             frame = prepare_frame(
                 self.source[int(f)],
                 self.data,
                 settings,
                 rng,
                 photometric=bool(self.data.get("photometric", False)),
-                grid_mask=last and self.data.get("grid_mask_prob", 0.0) > 0,
             )
             frame = filter_and_pad_gt(
                 frame, int(self.data.max_gt), keep_empty=not self.data.get("filter_empty_gt", True)
@@ -215,6 +242,29 @@ def _shards(shard_index: int | None, shard_count: int | None) -> tuple[int, int]
     return int(shard_index), int(shard_count)
 
 
+def _check_flip(config: ml_collections.ConfigDict, source) -> None:
+    """Refuse the random flip with the 'reference' CAN-bus layout.
+
+    `transforms.flip_rig` mirrors the BEV frame and the relative CAN-bus motion with it.
+    The reference layout holds the absolute world pose (translation, quaternion, patch
+    angle) that the official model reads as is; a flipped frame would need a mirrored
+    world pose the official pipeline (which never flips) has no definition of, so the
+    flip is refused rather than invented.
+    """
+    layouts = {
+        getattr(source, "can_bus_layout", "relative"),
+        config.get("model", ml_collections.ConfigDict()).get("can_bus_mode", "relative"),
+    }
+    flip_prob = float(config.data.get("flip_prob", 0.0))
+    if "reference" in layouts and flip_prob > 0:
+        raise ValueError(
+            f"config.data.flip_prob={flip_prob} with the 'reference' CAN-bus layout "
+            "(config.model.can_bus_mode='reference'): flipping mirrors the BEV frame, "
+            "not the absolute world pose the reference layout carries (the official "
+            "pipeline has no flip); set config.data.flip_prob=0"
+        )
+
+
 def make_train_loader(
     config: ml_collections.ConfigDict,
     source,
@@ -230,6 +280,7 @@ def make_train_loader(
     `config.train.batch_size // shard_count`. `iter(loader)` yields batches forever.
     """
     shard_index, shard_count = _shards(shard_index, shard_count)
+    _check_flip(config, source)
     global_batch = int(config.train.batch_size)
     if global_batch % shard_count:
         raise ValueError(

@@ -16,6 +16,11 @@ camera's image nearest in time; without annotations, groups of six images within
 0.1 s), interpolates the ego pose at
 every camera's own timestamp (linear translation, slerp rotation) and builds `lidar2img`
 exactly as `NuScenesSource` does, so both give the same frames for the same data.
+`can_bus_layout` 'relative' (default) or 'reference' picks the CAN-bus layout
+(`common.CAN_BUS_LAYOUTS`); 'reference' takes translation and quaternion of the
+map -> base_link message at the keyframe time as given (x, y, z, w reordered to
+w, x, y, z; slerped between the neighbouring messages' quaternions when none is exactly
+at that time).
 Cameras with distortion are rectified to their K in `[i]` (maps precomputed once with
 `geometry.project_camera` in the main process).
 
@@ -57,7 +62,8 @@ from bevjax.data.common import (
     DETECTION_TO_CATEGORY,
     LIDAR_NAME,
     DataFormatError,
-    can_bus_vectors,
+    can_bus_in_layout,
+    check_can_bus_layout,
     decode_jpeg,
     devkit_velocity,
     global_boxes_to_bev,
@@ -136,6 +142,22 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
     return (math.sin((1 - a) * theta) * q0 + math.sin(a * theta) * q1) / math.sin(theta)
 
 
+def interpolate_quaternion(times_ns: np.ndarray, quaternions: np.ndarray, t_ns: int) -> np.ndarray:
+    """Quaternion `[4]` (w, x, y, z) at `t_ns` from sorted samples (`quaternions [P, 4]`).
+
+    The sample itself where one lies exactly at `t_ns` (the first such), else the slerp of
+    its neighbours (clamped to the end samples outside the range), as `interpolate_pose`.
+    """
+    i = int(np.searchsorted(times_ns, t_ns))
+    if i < len(times_ns) and times_ns[i] == t_ns:
+        return np.array(quaternions[i], np.float64)
+    if i == 0 or i == len(times_ns):
+        return np.array(quaternions[0 if i == 0 else -1], np.float64)
+    t0, t1 = times_ns[i - 1], times_ns[i]
+    a = (t_ns - t0) / (t1 - t0)
+    return _slerp(np.asarray(quaternions[i - 1], np.float64), np.asarray(quaternions[i]), a)
+
+
 def interpolate_pose(times_ns: np.ndarray, poses: np.ndarray, t_ns: int) -> np.ndarray:
     """Pose `[4, 4]` at `t_ns` from sorted samples (`times_ns [P]`, `poses [P, 4, 4]`).
 
@@ -192,6 +214,7 @@ class _FileScan:
         self.static_tf: dict[str, np.ndarray] = {}
         self.ego_times: list[int] = []
         self.ego_poses: list[np.ndarray] = []
+        self.ego_quaternions: list[tuple[float, float, float, float]] = []  # w, x, y, z
         self.annotations: dict[int, list] = {}
         self.expected_keyframes: int | None = None
         self.truncated_error: str | None = None
@@ -276,6 +299,8 @@ class _FileScan:
                 stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else log_time
                 self.ego_times.append(stamp)
                 self.ego_poses.append(_transform_of(msg))
+                q = msg.rotation
+                self.ego_quaternions.append((q.w, q.x, q.y, q.z))
             elif parent == "base_link":
                 self.static_tf.setdefault(child.upper(), _transform_of(msg))
             return
@@ -293,6 +318,8 @@ class McapSource:
         LIDAR_TOP on /tf).
       allow_truncated: keep the intact keyframes before a truncation (see module doc).
       cameras: camera names (upper case) in the order of the frame's camera axis.
+      can_bus_layout: 'relative' (bevjax) or 'reference' (the official absolute pose;
+        see the module docstring).
     """
 
     def __init__(
@@ -301,9 +328,11 @@ class McapSource:
         bev_frame: str = "ego",
         allow_truncated: bool = False,
         cameras: Sequence[str] = CAMERA_NAMES,
+        can_bus_layout: str = "relative",
     ):
         if bev_frame not in ("ego", "lidar"):
             raise ValueError(f"bev_frame must be 'ego' or 'lidar', got {bev_frame!r}")
+        self.can_bus_layout = check_can_bus_layout(can_bus_layout)
         if isinstance(paths, (str, os.PathLike)):
             paths = (
                 sorted(glob.glob(os.path.join(paths, "*.mcap")))
@@ -324,10 +353,13 @@ class McapSource:
                 raise DataFormatError(f"missing MCAP file {path}")
             self._frames.extend(self._index_file(scene_id, path, allow_truncated))
         if self._frames:
-            can_bus = can_bus_vectors(
-                np.stack([f["bev2global"] for f in self._frames]),
-                np.asarray([f["timestamp"] for f in self._frames]),
-                np.asarray([f["scene_id"] for f in self._frames]),
+            can_bus = can_bus_in_layout(
+                self.can_bus_layout,
+                bev2global=np.stack([f["bev2global"] for f in self._frames]),
+                timestamps=np.asarray([f["timestamp"] for f in self._frames]),
+                scene_ids=np.asarray([f["scene_id"] for f in self._frames]),
+                ego_translations=np.stack([f["ego_translation"] for f in self._frames]),
+                ego_quaternions_wxyz=np.stack([f["_ego_quaternion"] for f in self._frames]),
             )
             for f, c in zip(self._frames, can_bus, strict=True):
                 f["can_bus"] = c
@@ -373,6 +405,7 @@ class McapSource:
         order = np.argsort(scan.ego_times, kind="stable")
         ego_times = np.asarray(scan.ego_times, np.int64)[order]
         ego_poses = np.stack(scan.ego_poses)[order]
+        ego_quaternions = np.asarray(scan.ego_quaternions, np.float64)[order]
 
         def ego_pose(t_ns: int, topic: str) -> np.ndarray:
             if (
@@ -462,6 +495,7 @@ class McapSource:
                     "sample_token": token or f"{os.path.basename(path)}@{t_key}",
                     "ego_translation": ego2global_key[:3, 3].copy(),
                     "log_time_ns": np.int64(t_key),
+                    "_ego_quaternion": interpolate_quaternion(ego_times, ego_quaternions, t_key),
                     "gt_boxes": gt.astype(np.float32),
                     "gt_labels": np.asarray([b["label"] for b in boxes], np.int32).reshape(m),
                     "gt_attrs": np.asarray([b["attribute"] for b in boxes], np.int32).reshape(m),

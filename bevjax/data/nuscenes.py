@@ -1,6 +1,7 @@
 """nuScenes tables: a random-access frame source (no devkit needed) and a table writer.
 
-`NuScenesSource(root, version, split=None, bev_frame='lidar' | 'ego')` reads
+`NuScenesSource(root, version, split=None, bev_frame='lidar' | 'ego',
+can_bus_layout='relative' | 'reference')` reads
 `<root>/<version>/*.json` (SPEC 7) once, precomputes every keyframe's matrices and
 ground truth in the main process, and reads only the six JPEGs in `[i]` (so grain worker
 processes decode images and never need JAX or the tables).
@@ -10,7 +11,10 @@ Frame (DESIGN.md contract plus extras):
   lidar2img `[6, 4, 4] float32`: BEV frame -> pixels, through the ego poses at both the
     LiDAR and the camera timestamps: cam -> ego(t_cam) -> global -> ego(t_lidar) [-> lidar];
   bev2global `[4, 4] float64` (ego or LiDAR pose at the keyframe's LiDAR time);
-  can_bus `[18] float32` (common.can_bus_vectors); timestamp `[] float64` seconds since
+  can_bus `[18]`: float32 `common.can_bus_vectors` ('relative' layout) or float64
+    `common.reference_can_bus_vectors` ('reference': the LIDAR_TOP keyframe's ego_pose
+    record, translation and quaternion verbatim, whatever `bev_frame`);
+  timestamp `[] float64` seconds since
   the scene's first keyframe; scene_id `[] int32` (index of the scene among all scenes of
   the version, sorted by name, whatever the split); sample_token (str);
   ego_translation `[3] float64` (global); gt_boxes `[M, 9] float32` in the BEV frame with
@@ -38,7 +42,8 @@ from bevjax.data.common import (
     LIDAR_NAME,
     VISIBILITY_LEVELS,
     DataFormatError,
-    can_bus_vectors,
+    can_bus_in_layout,
+    check_can_bus_layout,
     devkit_velocity,
     global_boxes_to_bev,
     read_image,
@@ -120,6 +125,8 @@ class NuScenesSource:
       bev_frame: 'lidar' (the reference LiDAR frame, as the reference checkpoints) or
         'ego' (x forward, y left, z up, at the LiDAR timestamp).
       cameras: camera channels, in the order of the frame's camera axis.
+      can_bus_layout: 'relative' (bevjax) or 'reference' (the official absolute pose;
+        `common.CAN_BUS_LAYOUTS`).
     """
 
     def __init__(
@@ -129,16 +136,20 @@ class NuScenesSource:
         split: str | None = None,
         bev_frame: str = "lidar",
         cameras: Sequence[str] = CAMERA_NAMES,
+        can_bus_layout: str = "relative",
     ):
         if bev_frame not in ("lidar", "ego"):
             raise ValueError(f"bev_frame must be 'lidar' or 'ego', got {bev_frame!r}")
+        self.can_bus_layout = check_can_bus_layout(can_bus_layout)
         self.root = root
         self.version = version
         self.split = split
         self.bev_frame = bev_frame
         self.cameras = tuple(cameras)
         tables = _Tables(root, version)
-        self._frames = _index_frames(tables, root, version, split, bev_frame, self.cameras)
+        self._frames = _index_frames(
+            tables, root, version, split, bev_frame, self.cameras, self.can_bus_layout
+        )
         self.scene_ids = np.asarray([f["scene_id"] for f in self._frames], np.int32)
         self.timestamps = np.asarray([f["timestamp"] for f in self._frames], np.float64)
         self.sample_tokens = [f["sample_token"] for f in self._frames]
@@ -168,6 +179,7 @@ def _index_frames(
     split: str | None,
     bev_frame: str,
     cameras: tuple[str, ...],
+    can_bus_layout: str,
 ) -> list[dict]:
     from bevjax import geometry  # main process only
 
@@ -224,6 +236,7 @@ def _index_frames(
         return record, sensor_pose[token]
 
     frames: list[dict] = []
+    ego_quaternions: list[list[float]] = []  # (w, x, y, z) of each frame's LIDAR_TOP ego_pose
     for scene in all_scenes:
         if scene["name"] not in chosen:
             continue
@@ -250,14 +263,11 @@ def _index_frames(
                     )
                 sds.append(sd)
             # Ego poses at the LiDAR time and at each camera's own time, in one batch.
-            ego2global = _poses(
-                [
-                    tables.get(
-                        "ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}"
-                    )
-                    for sd in sds
-                ]
-            )
+            ego_records = [
+                tables.get("ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}")
+                for sd in sds
+            ]
+            ego2global = _poses(ego_records)
             _, lidar2ego = calibration(
                 lidar_sd["calibrated_sensor_token"], f"sample_data {lidar_sd['token']}"
             )
@@ -346,7 +356,7 @@ def _index_frames(
                     "timestamp": np.float64(t_sample - scene_start),
                     "scene_id": np.int32(scene_index[scene["token"]]),
                     "sample_token": token,
-                    "ego_translation": ego2global[0, :3, 3].copy(),
+                    "ego_translation": ego2global[0, :3, 3].copy(),  # the record's, verbatim
                     "gt_boxes": boxes.astype(np.float32),
                     "gt_labels": labels,
                     "gt_attrs": attrs,
@@ -357,13 +367,17 @@ def _index_frames(
                     "image_hw": hws,
                 }
             )
+            ego_quaternions.append(ego_records[0]["rotation"])
             referrer = f"sample {token} next"
             token = sample["next"]
     if frames:
-        can_bus = can_bus_vectors(
-            np.stack([f["bev2global"] for f in frames]),
-            np.asarray([f["timestamp"] for f in frames]),
-            np.asarray([f["scene_id"] for f in frames]),
+        can_bus = can_bus_in_layout(
+            can_bus_layout,
+            bev2global=np.stack([f["bev2global"] for f in frames]),
+            timestamps=np.asarray([f["timestamp"] for f in frames]),
+            scene_ids=np.asarray([f["scene_id"] for f in frames]),
+            ego_translations=np.stack([f["ego_translation"] for f in frames]),
+            ego_quaternions_wxyz=np.asarray(ego_quaternions, np.float64).reshape(-1, 4),
         )
         for f, c in zip(frames, can_bus, strict=True):
             f["can_bus"] = c

@@ -19,6 +19,12 @@ images, so geometry is right with or without the permutation, and the permutatio
 the learned camera embeddings meaningful. Boxes, yaw, velocities and the CAN-bus motion
 are mirrored; `bev2global` becomes M @ bev2global @ F with world mirror M = diag(1, -1, 1)
 so it stays a rotation and relative poses between frames are the mirrored ones.
+The CAN-bus mirror is that of the 'relative' layout (`common.can_bus_vectors`); frames in
+the 'reference' layout (absolute world pose) must not be flipped: the official pipeline
+never flips, and the loader refuses `flip_prob > 0` with that layout.
+
+GridMask is not a host transform: the model applies it on the device to normalised
+images (holes exactly 0 after normalisation), as the official code does.
 """
 
 from __future__ import annotations
@@ -102,6 +108,8 @@ def front_axis(lidar2img: np.ndarray) -> np.ndarray:
 
 def flip_rig(frame: dict, mirror_axis: int | None = None, permute_cameras: bool = True) -> dict:
     """Mirror the world and flip every image horizontally (see the module docstring).
+
+    `can_bus` is mirrored as the 'relative' layout; never flip 'reference'-layout frames.
 
     Args:
       mirror_axis: 0 mirrors BEV x, 1 mirrors BEV y; None picks the axis perpendicular to
@@ -207,32 +215,4 @@ def photometric_distortion(
         out_images.append(img)
     out = _copy(frame)
     out["images"] = np.stack(out_images)
-    return out
-
-
-def grid_mask(frame: dict, rng: np.random.Generator, prob: float = 0.7, ratio: float = 0.5) -> dict:
-    """GridMask (as the reference: one mask for all cameras, mode 1, no rotation).
-
-    With probability `prob`: a period d ~ U[2, H), stripes of width l = d * ratio (rounded,
-    1 <= l < d) along both axes at a random phase; pixels off every stripe (squares of
-    side d - l) are zeroed.
-    """
-    if rng.uniform() >= prob:
-        return frame
-    images = frame["images"]
-    h, w = images.shape[1:3]
-    hh = int(math.ceil(math.sqrt(h * h + w * w)))
-    d = int(rng.integers(2, h))
-    l = min(max(int(d * ratio + 0.5), 1), d - 1)
-    st_h, st_w = int(rng.integers(d)), int(rng.integers(d))
-    on_row = np.zeros(hh, bool)  # stripes along the rows / the columns
-    on_col = np.zeros(hh, bool)
-    for i in range(hh // d):
-        on_row[d * i + st_h : min(d * i + st_h + l, hh)] = True
-        on_col[d * i + st_w : min(d * i + st_w + l, hh)] = True
-    top, left = (hh - h) // 2, (hh - w) // 2
-    keep = on_row[top : top + h, None] | on_col[None, left : left + w]
-    keep_u8 = keep.astype(np.uint8)
-    out = _copy(frame)
-    out["images"] = np.stack([cv2.bitwise_and(im, im, mask=keep_u8) for im in images])
     return out

@@ -80,12 +80,18 @@ def _level_normaliser(spatial_shapes: Sequence[tuple[int, int]]) -> jax.Array:
 
 
 class TemporalSelfAttention(nn.Module):
-    """Deformable self-attention over two queues: the aligned history BEV and the query.
+    """Deformable self-attention over two queues of values: the aligned history BEV and
+    the current BEV query (SPEC 2).
 
     Offsets (2 queues x heads x points x 2) and weights (2 x heads x points, softmax over
     the points of each queue) come from concat(history, query + pos) (or query + pos only,
     `offsets_from='query'`, paper ablation B); the two queue outputs are averaged, then
     output projection, dropout and the residual.
+
+    With a history the official encoder gives every layer the same two values, built once
+    before the layer loop: the aligned previous BEV and the encoder's input query
+    (learned queries + CAN-bus MLP), not the layer's own input. At a scene's first frame
+    both values are the layer's query. The caller chooses (`EncoderLayer`).
     """
 
     embed_dims: int = 256
@@ -102,26 +108,30 @@ class TemporalSelfAttention(nn.Module):
         query: jax.Array,
         query_pos: jax.Array,
         history: jax.Array,
+        current: jax.Array,
         reference_2d: jax.Array,
         bev_hw: tuple[int, int],
         deterministic: bool = True,
     ) -> jax.Array:
-        """query [B, Q, C], query_pos [Q, C], history [B, Q, C] (already aligned; the query
-        itself where there is none), reference_2d [Q, 2] -> [B, Q, C]."""
+        """query [B, Q, C] (the layer input, also the residual), query_pos [Q, C], history
+        [B, Q, C] queue-0 value (aligned previous BEV), current [B, Q, C] queue-1 value,
+        reference_2d [Q, 2] or [B, 2, Q, 2] normalised (x, y) reference points per queue
+        -> [B, Q, C]."""
         if self.offsets_from not in ("query", "query_and_history"):
             raise ValueError(
                 f"offsets_from must be 'query' or 'query_and_history', got {self.offsets_from!r}"
             )
         batch, num_query, channels = query.shape
         heads, points, queues = self.num_heads, self.num_points, self.num_queues
+        history = history.astype(query.dtype)
         positioned = query + query_pos[None].astype(query.dtype)
         if self.offsets_from == "query_and_history":
-            offset_input = jnp.concatenate([history.astype(query.dtype), positioned], -1)
+            offset_input = jnp.concatenate([history, positioned], -1)
         else:
             offset_input = positioned
 
         # Queue 0 is the history, queue 1 the current query (reference order).
-        value = jnp.stack([history.astype(query.dtype), query], axis=1)  # [B, 2, Q, C]
+        value = jnp.stack([history, current.astype(query.dtype)], axis=1)  # [B, 2, Q, C]
         value = _dense(channels, "value_proj", self.dtype)(value)
         value = value.reshape(batch * queues, num_query, heads, channels // heads)
 
@@ -140,8 +150,12 @@ class TemporalSelfAttention(nn.Module):
         weights = weights.transpose(0, 3, 1, 2, 4).reshape(
             batch * queues, num_query, heads, 1, points
         )
+        reference = jnp.asarray(reference_2d, jnp.float32)
+        if reference.ndim == 2:
+            reference = jnp.broadcast_to(reference, (batch, queues, num_query, 2))
+        reference = reference.reshape(batch * queues, num_query, 2)
         normaliser = _level_normaliser([bev_hw])  # [1, 2]
-        locations = reference_2d.astype(jnp.float32)[None, :, None, None, None, :] + (
+        locations = reference[:, :, None, None, None, :] + (
             offsets / normaliser[None, None, None, :, None, :]
         )
         out = multi_scale_deformable_attention(value, (tuple(bev_hw),), locations, weights)
@@ -404,7 +418,11 @@ class PackedInProjection(nn.Module):
 
 
 class MultiHeadSelfAttention(nn.Module):
-    """torch nn.MultiheadAttention as mmcv uses it: q = k = x + pos, v = x; residual."""
+    """torch nn.MultiheadAttention as mmcv uses it: q = k = x + pos, v = x; residual.
+
+    mmcv's `MultiheadAttention(dropout=p)` drops both the attention probabilities (inside
+    torch's module) and the projected output (its dropout layer) with p.
+    """
 
     embed_dims: int = 256
     num_heads: int = 8
@@ -418,7 +436,15 @@ class MultiHeadSelfAttention(nn.Module):
         positioned = x + pos
         q, k, v = PackedInProjection(c, self.dtype, name="in_proj")(positioned, positioned, x)
         split = lambda t: t.reshape(*t.shape[:-1], heads, c // heads)  # noqa: E731
-        out = nn.dot_product_attention(split(q), split(k), split(v))
+        drop_attention = not deterministic and self.dropout > 0
+        out = nn.dot_product_attention(
+            split(q),
+            split(k),
+            split(v),
+            dropout_rng=self.make_rng("dropout") if drop_attention else None,
+            dropout_rate=self.dropout if drop_attention else 0.0,
+            deterministic=not drop_attention,
+        )
         out = out.reshape(*x.shape[:-1], c)
         out = _dense(c, "out_proj", self.dtype)(out)
         out = nn.Dropout(self.dropout)(out, deterministic=deterministic)

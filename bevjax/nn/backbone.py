@@ -202,6 +202,7 @@ class ResNet(nn.Module):
     style: str = "pytorch"
     out_indices: Sequence[int] = (3,)
     dcn_stages: Sequence[bool] = (False, False, False, False)
+    base_channels: int = 64  # stem width; stage s has base * 2**s planes (mmdet's base_channels)
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
@@ -209,13 +210,14 @@ class ResNet(nn.Module):
         if self.depth not in RESNET_STAGE_BLOCKS:
             raise ValueError(f"depth must be one of {tuple(RESNET_STAGE_BLOCKS)}, got {self.depth}")
         block_cls = BasicBlock if self.depth < 50 else Bottleneck
-        x = _conv(64, 7, 2, "conv1", self.dtype)(images.astype(self.dtype))
+        base = self.base_channels
+        x = _conv(base, 7, 2, "conv1", self.dtype)(images.astype(self.dtype))
         x = nn.relu(_frozen_bn("bn1", self.dtype)(x))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
-        in_channels = 64
+        in_channels = base
         outputs = []
         for stage, num_blocks in enumerate(RESNET_STAGE_BLOCKS[self.depth]):
-            planes = 64 * 2**stage
+            planes = base * 2**stage
             for block in range(num_blocks):
                 stride = 2 if (block == 0 and stage > 0) else 1
                 out_channels = planes * block_cls.expansion
@@ -280,6 +282,7 @@ def build_backbone(
     dcn: bool = False,
     cnn_widths: Sequence[int] = (16, 32, 64, 128),
     cnn_strides: Sequence[int] = (),
+    base_channels: int = 64,
     dtype: jnp.dtype = jnp.float32,
 ) -> nn.Module:
     """'resnet18' | 'resnet50' | 'resnet101' | 'cnn' -> the backbone module."""
@@ -292,6 +295,7 @@ def build_backbone(
             style=style,
             out_indices=tuple(out_indices),
             dcn_stages=dcn_stages,
+            base_channels=base_channels,
             dtype=dtype,
         )
     raise ValueError(f"backbone must be 'resnet18', 'resnet50', 'resnet101' or 'cnn', got {name!r}")

@@ -46,43 +46,74 @@ class EncoderLayer(nn.Module):
         query: jax.Array,
         query_pos: jax.Array,
         history: jax.Array,
+        encoder_query: jax.Array,
         history_valid: jax.Array,
-        reference_2d: jax.Array,
+        reference_tsa: jax.Array,
         bev_hw: tuple[int, int],
         features: jax.Array,
         spatial_shapes: Sequence[tuple[int, int]],
         views: HitViews,
         deterministic: bool = True,
     ) -> jax.Array:
-        """query [B, Q, C], query_pos [Q, C], history [B, Q, C] aligned previous BEV,
-        history_valid [B] bool (False: the history is this layer's query, as at a scene's
-        first frame), reference_2d [Q, 2], features [B, N, S, C], views: the hit views."""
+        """query [B, Q, C] the layer input, query_pos [Q, C], history [B, Q, C] aligned
+        previous BEV, encoder_query [B, Q, C] the encoder's input query, history_valid [B]
+        bool, reference_tsa [B, 2, Q, 2] TSA reference points per queue (history,
+        current), features [B, N, S, C], views: the hit views.
+
+        With a history, TSA reads [history, encoder_query] in every layer (the official
+        wiring); without one (history_valid False, as at a scene's first frame) it reads
+        [query, query] of this layer.
+        """
         c = self.embed_dims
-        history = jnp.where(history_valid[:, None, None], history.astype(query.dtype), query)
+        use = history_valid[:, None, None]
+        history_value = jnp.where(use, history.astype(query.dtype), query)
+        current_value = jnp.where(use, encoder_query.astype(query.dtype), query)
         x = TemporalSelfAttention(
-            c,
-            self.num_heads,
-            self.tsa_points,
-            self.offsets_from,
-            self.dropout,
-            self.dtype,
+            embed_dims=c,
+            num_heads=self.num_heads,
+            num_points=self.tsa_points,
+            offsets_from=self.offsets_from,
+            dropout=self.dropout,
+            dtype=self.dtype,
             name="temporal_self_attn",
-        )(query, query_pos, history, reference_2d, bev_hw, deterministic)
+        )(query, query_pos, history_value, current_value, reference_tsa, bev_hw, deterministic)
         x = layer_norm("norm1", self.dtype)(x)
         x = SpatialCrossAttention(
-            c,
-            self.num_heads,
-            self.num_levels,
-            self.sca_points,
-            self.sca_mode,
-            self.dropout,
-            self.dtype,
+            embed_dims=c,
+            num_heads=self.num_heads,
+            num_levels=self.num_levels,
+            num_points=self.sca_points,
+            mode=self.sca_mode,
+            dropout=self.dropout,
+            dtype=self.dtype,
             offset_init_scale=self.sca_offset_init_scale,
             name="spatial_cross_attn",
         )(x, features, spatial_shapes, views, deterministic)
         x = layer_norm("norm2", self.dtype)(x)
         x = FeedForward(c, self.ffn_dims, self.dropout, self.dtype, name="ffn")(x, deterministic)
         return layer_norm("norm3", self.dtype)(x)
+
+
+def tsa_reference_points(
+    bev_hw: tuple[int, int], shift: jax.Array, history_valid: jax.Array, legacy_shift: bool
+) -> jax.Array:
+    """Reference points of the two TSA queues [B, 2, Q, 2] (history, current).
+
+    The history half is shifted by `shift` [B, 2] (normalised (x, y); zero under the exact
+    warp, which has already moved the history onto the current grid) where a history is
+    used. `legacy_shift` reproduces the 2022 release (68e6af5, the published checkpoints):
+    its missing `.clone()` shifts the reference points in place, so both halves move,
+    history or not.
+    """
+    with jax.ensure_compile_time_eval():
+        reference = geometry.reference_points_2d(*bev_hw)  # [Q, 2]
+    shift = shift.astype(jnp.float32)[:, None, :]  # [B, 1, 2]
+    if legacy_shift:
+        shifted = reference[None] + shift
+        return jnp.stack([shifted, shifted], axis=1)
+    history_half = reference[None] + jnp.where(history_valid[:, None, None], shift, 0.0)
+    current_half = jnp.broadcast_to(reference[None], history_half.shape)
+    return jnp.stack([history_half, current_half], axis=1)
 
 
 class BEVEncoder(nn.Module):
@@ -106,6 +137,7 @@ class BEVEncoder(nn.Module):
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
     sca_offset_init_scale: float = 1.0
+    legacy_shift: bool = False  # the 2022 release shifts both TSA halves (tsa_reference_points)
 
     @nn.compact
     def __call__(
@@ -115,10 +147,13 @@ class BEVEncoder(nn.Module):
         can_bus: jax.Array,
         history: jax.Array,
         history_valid: jax.Array,
+        history_shift: jax.Array | None = None,
         deterministic: bool = True,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """features: L levels [B, N, h_l, w_l, C]; lidar2img [B, N, 4, 4]; can_bus [B, 18];
-        history [B, H*W, C] (aligned previous BEV); history_valid [B] bool.
+        history [B, H*W, C] (aligned previous BEV); history_valid [B] bool; history_shift
+        [B, 2] normalised (x, y) shift of the history's TSA reference points (the
+        reference alignment; None = zeros, the exact warp).
 
         Returns bev [B, H*W, C] (compute dtype) and diagnostics {'sca_overflow': [B] int32,
         'sca_hit_pairs': [B] int32}.
@@ -140,6 +175,7 @@ class BEVEncoder(nn.Module):
         ego = nn.Dense(c, kernel_init=xavier, dtype=self.dtype, name="can_bus_mlp_1")(nn.relu(ego))
         ego = layer_norm("can_bus_norm", self.dtype)(nn.relu(ego))  # [B, C]
         query = bev_queries[None].astype(self.dtype) + ego[:, None, :]
+        encoder_query = query  # TSA's current-queue value in every layer (with a history)
 
         level_embeds = self.param("level_embeds", nn.initializers.normal(1.0), (self.num_levels, c))
         cams_embeds = self.param("cams_embeds", nn.initializers.normal(1.0), (self.num_cams, c))
@@ -159,7 +195,6 @@ class BEVEncoder(nn.Module):
         depth = self.num_pillar_heights
         with jax.ensure_compile_time_eval():  # static grid: constants, not traced ops
             pillars = geometry.pillar_points(bev_h, bev_w, self.pc_range, depth).reshape(-1, 3)
-            reference_2d = geometry.reference_points_2d(bev_h, bev_w)
         uv, valid = jax.vmap(lambda l2i: geometry.project_to_cameras(pillars, l2i, self.image_hw))(
             lidar2img.astype(jnp.float32)
         )
@@ -167,27 +202,33 @@ class BEVEncoder(nn.Module):
         hit_heights = valid.reshape(batch, self.num_cams, num_query, depth)
         # The hit masks are the same in every layer: compact them once.
         views = gather_hit_views(reference_cam, hit_heights, self.sca_capacity)
+        if history_shift is None:
+            history_shift = jnp.zeros((batch, 2), jnp.float32)
+        reference_tsa = tsa_reference_points(
+            (bev_h, bev_w), history_shift, history_valid, self.legacy_shift
+        )
 
         for layer in range(self.num_layers):
             query = EncoderLayer(
-                c,
-                self.num_heads,
-                self.ffn_dims,
-                self.tsa_points,
-                self.sca_points,
-                self.num_levels,
-                self.sca_mode,
-                self.offsets_from,
-                self.dropout,
-                self.dtype,
+                embed_dims=c,
+                num_heads=self.num_heads,
+                ffn_dims=self.ffn_dims,
+                tsa_points=self.tsa_points,
+                sca_points=self.sca_points,
+                num_levels=self.num_levels,
+                sca_mode=self.sca_mode,
+                offsets_from=self.offsets_from,
+                dropout=self.dropout,
+                dtype=self.dtype,
                 sca_offset_init_scale=self.sca_offset_init_scale,
                 name=f"layers_{layer}",
             )(
                 query,
                 query_pos,
                 history,
+                encoder_query,
                 history_valid,
-                reference_2d,
+                reference_tsa,
                 (bev_h, bev_w),
                 features_flat,
                 spatial_shapes,

@@ -9,8 +9,8 @@ directory) with 800x450 images (scale 0.5), the size the tiny preset trains on, 
 decode cost matches nuScenes at tiny scale. A frame is the six cameras of one keyframe.
 Rows:
   decode          NuScenesSource[i]: read + decode six JPEGs (one process)
-  decode+transform  + resize / pad to config.data.image_hw, photometric distortion,
-                    GridMask on the trained frame (one process)
+  decode+transform  + resize / pad to config.data.image_hw, photometric distortion
+                    (one process; GridMask runs on the device, in the model)
   loader w=K      make_train_loader with K grain worker processes, clips of T frames,
                   batch B (after a warm-up batch that absorbs process start-up)
 """
@@ -80,7 +80,6 @@ def main() -> None:
             settings,
             rng,
             photometric=bool(config.data.photometric),
-            grid_mask=config.data.grid_mask_prob > 0,
         )
     transform_time = time.perf_counter() - t
     rows.append(("decode+transform", n, rows[0][2] + transform_time))
