@@ -7,6 +7,10 @@
 
 from __future__ import annotations
 
+import ast
+from collections.abc import Mapping, Sequence
+from typing import Any
+
 import ml_collections
 
 PRESETS = ("nano", "tiny", "small", "base")
@@ -176,6 +180,9 @@ def _train_config(preset: str) -> ml_collections.ConfigDict:
     t.warmup_start_factor = 1.0 / 3.0  # linear warm-up from lr / 3
     t.min_lr_factor = 1e-3  # cosine decays to lr x 1e-3 at `steps`
     t.grad_clip_norm = 35.0
+    # tiny / small / base refuse to train from a random ResNet unless this is set (or
+    # --init_from gives pretrained weights; scripts/import_checkpoint.py converts them).
+    t.allow_random_backbone = False
     # Non-finite loss or gradients: the update is skipped and counted; this many in a row
     # stops training (the last good checkpoint stays intact).
     t.max_nonfinite_in_a_row = 5
@@ -250,3 +257,36 @@ def get_config(preset: str = "nano") -> ml_collections.ConfigDict:
     config.parallel = _parallel_config(preset)
     config.eval = _eval_config(preset)
     return config
+
+
+# ------------------------------------------------------------------ overrides
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """KEY=VALUE strings (sweep's and import_checkpoint's --set) -> a dict, values read as
+    Python literals where they are one, else as strings: ['train.steps=100',
+    'data.root=/x'] -> {'train.steps': 100, 'data.root': '/x'}."""
+    overrides = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set wants KEY=VALUE, got {item!r}")
+        try:
+            overrides[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            overrides[key] = text
+    return overrides
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides: Mapping[str, Any]) -> None:
+    """Set dotted fields of `config`; a field it does not have is a KeyError."""
+    for key, value in overrides.items():
+        *parents, leaf = key.split(".")
+        node = config
+        for part in parents:
+            if part not in node:
+                raise KeyError(f"--set {key}: the config has no field {part!r}")
+            node = node[part]
+        if leaf not in node:
+            raise KeyError(f"--set {key}: the config has no field {leaf!r}")
+        if isinstance(node[leaf], tuple) and isinstance(value, list):
+            value = tuple(value)
+        node[leaf] = value

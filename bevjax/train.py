@@ -175,6 +175,30 @@ def create_train_state(
 
 
 # -------------------------------------------------------------------------- optimiser
+def optimizer_and_state_fn(
+    config: ml_collections.ConfigDict, init_variables: Mapping[str, PyTree] | None = None
+) -> tuple[optax.GradientTransformation, Callable[[], TrainState]]:
+    """(tx, make_state): the optimiser of `config` and a function building the fresh
+    TrainState (`jax.eval_shape` of it is the restore target). The model variables are a
+    fresh `init_params` from `config.seed`, or `init_variables` (e.g. imported weights,
+    `bevjax.checkpoint.load_variables`)."""
+    from bevjax import model as model_lib
+    from bevjax import predict
+
+    init_rng, state_rng = jax.random.split(jax.random.key(config.seed))
+    abstract_variables = jax.eval_shape(lambda r: predict.init_params(config, r), init_rng)
+    tx = make_optimizer(config, model_lib.param_labels(abstract_variables["params"]))
+
+    def make_state() -> TrainState:
+        if init_variables is not None:
+            variables = jax.tree.map(jnp.asarray, dict(init_variables))
+        else:
+            variables = predict.init_params(config, init_rng)
+        return create_train_state(variables, tx, jax.random.key_data(state_rng))
+
+    return tx, make_state
+
+
 def learning_rate_schedule(config: ml_collections.ConfigDict, multiplier: float = 1.0):
     """Linear warm-up from lr * warmup_start_factor, then cosine to lr * min_lr_factor.
 
@@ -260,6 +284,8 @@ def _all_finite(tree: PyTree) -> jax.Array:
 
 # Losses of the optional heads, reported next to loss_cls / loss_box when present.
 _AUX_LOSSES = ("loss_heatmap", "loss_heatmap_velocity", "loss_seg")
+# Counts of what a static limit dropped in the trained frames of the (global) batch.
+_LIMIT_COUNTS = ("sca_overflow", "gt_truncated")
 
 
 def train_step(
@@ -324,6 +350,12 @@ def train_step(
                 outputs["seg_logits"], batch["gt_seg"][:, -1], config, axis_name=axis_name
             )
             loss = loss + aux["loss_seg"]
+        # Silent limits made visible: SCA hits beyond config.model.sca_capacity and GT
+        # boxes beyond config.data.max_gt (dropped on the host) in the trained frame.
+        if "diagnostics" in outputs:
+            aux["sca_overflow"] = jnp.sum(outputs["diagnostics"]["sca_overflow"])
+        if "gt_truncated" in batch:
+            aux["gt_truncated"] = jnp.sum(batch["gt_truncated"][:, -1])
         return loss, aux
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -331,7 +363,7 @@ def train_step(
         loss, grads = lax.psum((loss, grads), axis_name)
         aux = dict(aux, loss_cls=lax.psum(aux["loss_cls"], axis_name))
         aux = dict(aux, loss_box=lax.psum(aux["loss_box"], axis_name))
-        for key in _AUX_LOSSES:
+        for key in (*_AUX_LOSSES, *_LIMIT_COUNTS):
             if key in aux:
                 aux = dict(aux, **{key: lax.psum(aux[key], axis_name)})
 
@@ -361,7 +393,7 @@ def train_step(
         "finite": finite,
         "nonfinite_in_a_row": new_state.nonfinite_in_a_row,
     }
-    for key in _AUX_LOSSES:
+    for key in (*_AUX_LOSSES, *_LIMIT_COUNTS):
         if key in aux:
             metrics[key] = aux[key]
     if with_grads:
@@ -528,6 +560,45 @@ def abstract_train_state(
     """`jax.eval_shape` of `make_state` with every leaf given `sharding` (no allocation)."""
     shapes = jax.eval_shape(make_state)
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+
+
+class LimitWarnings:
+    """Warns once per kind when a static limit drops data during training: SCA hits
+    beyond `config.model.sca_capacity` (metric 'sca_overflow') and GT boxes beyond
+    `config.data.max_gt` ('gt_truncated'). The counts are also in every logged record.
+    Returns the warnings issued (for tests)."""
+
+    _ADVICE = {
+        "sca_overflow": (
+            "spatial cross-attention dropped {count} hit (query, camera) pairs at step {step} "
+            "(config.model.sca_capacity={limit}); raise it, or set 0 for the dense form"
+        ),
+        "gt_truncated": (
+            "{count} GT boxes of the trained frames were dropped at step {step} because a "
+            "frame had more than config.data.max_gt={limit} (the nearest were kept); raise "
+            "config.data.max_gt"
+        ),
+    }
+
+    def __init__(self, config: ml_collections.ConfigDict):
+        self._limits = {
+            "sca_overflow": config.model.get("sca_capacity", 0),
+            "gt_truncated": config.data.get("max_gt", 0),
+        }
+        self.warned: set[str] = set()
+
+    def check(self, metrics: Mapping[str, Any], step: int) -> list[str]:
+        issued = []
+        for key, advice in self._ADVICE.items():
+            if key in self.warned or key not in metrics:
+                continue
+            count = int(np.asarray(metrics[key]).reshape(-1)[0])
+            if count > 0:
+                message = advice.format(count=count, step=step, limit=self._limits[key])
+                logging.warning("%s (warned once; the count is logged as %r)", message, key)
+                self.warned.add(key)
+                issued.append(message)
+        return issued
 
 
 def check_nonfinite(

@@ -32,6 +32,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
+from bevjax import checkpoint as checkpoint_lib
 from bevjax import data, viz
 from bevjax import predict as predict_lib
 from bevjax.data import splits
@@ -134,8 +135,8 @@ def main(argv):
     print(f"[3/5] training nano (temporal) for {_STEPS.value} steps", flush=True)
     result = train_script.train_and_evaluate(temporal, os.path.join(workdir, "temporal"))
     rows["nano (temporal)"] = result["eval"]
-    variables, _ = train_script.load_variables(
-        temporal, os.path.join(workdir, "temporal", "checkpoints")
+    variables, _ = checkpoint_lib.load_variables(
+        os.path.join(workdir, "temporal", "checkpoints"), temporal
     )
     blanked, _, _ = train_script.evaluate_detections(
         temporal, variables, train_script.blank_images(train_script.eval_frames(temporal))

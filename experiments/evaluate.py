@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from absl import app, flags
 
+from bevjax import checkpoint as checkpoint_lib
 from bevjax.eval import detection as det
 from bevjax.eval import robustness
 from bevjax.eval import visibility as visibility_lib
@@ -169,7 +170,7 @@ def evaluate_checkpoint(
     Returns (metrics, extra) where extra holds the restored step and the detections in
     the result format (written as results.json next to the metrics).
     """
-    variables, step = train_script.load_variables(config, checkpoint)
+    variables, step = checkpoint_lib.load_variables(checkpoint, config)
     frames = train_script.eval_frames(config, split or "val")
     if blank:
         frames = train_script.blank_images(frames)

@@ -16,7 +16,6 @@ complete.
 
 from __future__ import annotations
 
-import ast
 import importlib.util
 import json
 import os
@@ -27,6 +26,7 @@ from typing import Any
 import ml_collections
 from absl import app, flags
 
+from bevjax.config import apply_overrides, parse_overrides
 from experiments import train as train_script
 
 _TABLE = flags.DEFINE_string("table", None, "Table config file (experiments/configs/table_*.py).")
@@ -48,36 +48,6 @@ def load_table(path: str) -> ModuleType:
     if missing:
         raise ValueError(f"{path} is not a table config: it lacks {missing}")
     return module
-
-
-def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
-    """['train.steps=100', 'data.root=/x'] -> {'train.steps': 100, 'data.root': '/x'}
-    (values read as Python literals where they are one, else as strings)."""
-    overrides = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set wants KEY=VALUE, got {item!r}")
-        try:
-            overrides[key] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            overrides[key] = text
-    return overrides
-
-
-def apply_overrides(config: ml_collections.ConfigDict, overrides: Mapping[str, Any]) -> None:
-    for key, value in overrides.items():
-        *parents, leaf = key.split(".")
-        node = config
-        for part in parents:
-            if part not in node:
-                raise KeyError(f"--set {key}: the config has no field {part!r}")
-            node = node[part]
-        if leaf not in node:
-            raise KeyError(f"--set {key}: the config has no field {leaf!r}")
-        if isinstance(node[leaf], tuple) and isinstance(value, list):
-            value = tuple(value)
-        node[leaf] = value
 
 
 def row_config(

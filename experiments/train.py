@@ -28,6 +28,7 @@ import numpy as np
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from bevjax import checkpoint as checkpoint_lib
 from bevjax import model as model_lib
 from bevjax import predict as predict_lib
 from bevjax import train as train_lib
@@ -38,16 +39,36 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints and metrics g
 _DISTRIBUTED = flags.DEFINE_bool(
     "distributed", False, "Call jax.distributed.initialize() (multi-host runs)."
 )
+_INIT_FROM = flags.DEFINE_string(
+    "init_from",
+    None,
+    "Start from these model variables (a scripts/import_checkpoint.py output or a training "
+    "checkpoint directory) instead of a random initialisation; ignored when resuming.",
+)
+_ALLOW_RANDOM_BACKBONE = flags.DEFINE_bool(
+    "allow_random_backbone",
+    False,
+    "Let tiny / small / base train from a random ResNet (config.train.allow_random_backbone).",
+)
 
 
 # ------------------------------------------------------------------------------ input
 def check_image_size(config: ml_collections.ConfigDict) -> None:
-    """The loader pads images to config.data.image_hw; the model expects model.image_hw."""
+    """The loader pads images to config.data.image_hw; the model expects model.image_hw
+    and zeroes the padding outside model.image_valid_hw (= the loader's resize_hw)."""
     data_hw, model_hw = tuple(config.data.image_hw), tuple(config.model.image_hw)
     if data_hw != model_hw:
         raise ValueError(
             f"config.data.image_hw={data_hw} (what the loader produces) differs from "
             f"config.model.image_hw={model_hw} (what the model expects)"
+        )
+    resize_hw = config.data.get("resize_hw")
+    valid_hw = tuple(config.model.get("image_valid_hw", ()))
+    if resize_hw and valid_hw and tuple(resize_hw) != valid_hw:
+        raise ValueError(
+            f"config.model.image_valid_hw={valid_hw} (the image inside the padding, zeroed "
+            f"outside after normalisation) differs from config.data.resize_hw="
+            f"{tuple(resize_hw)} (what the loader resizes to before padding)"
         )
 
 
@@ -199,42 +220,37 @@ def _progress_bar(total: int, initial: int):
 
 
 # ------------------------------------------------------------------------ checkpoint
-def _optimizer_and_state_fn(config: ml_collections.ConfigDict):
-    """(tx, make_state): the optimiser and a function building the fresh TrainState
-    (`jax.eval_shape` of it is the restore target)."""
-    init_rng, state_rng = jax.random.split(jax.random.key(config.seed))
-    abstract_variables = jax.eval_shape(lambda r: predict_lib.init_params(config, r), init_rng)
-    tx = train_lib.make_optimizer(config, model_lib.param_labels(abstract_variables["params"]))
-
-    def make_state():
-        variables = predict_lib.init_params(config, init_rng)
-        return train_lib.create_train_state(variables, tx, jax.random.key_data(state_rng))
-
-    return tx, make_state
-
-
-def load_variables(
-    config: ml_collections.ConfigDict, checkpoint_dir: str, step: int | None = None
-) -> tuple[dict[str, Any], int]:
-    """Model variables {'params', 'batch_stats'} of a training checkpoint (default: the
-    latest complete step) -> (variables, step), on the first local device."""
-    _, make_state = _optimizer_and_state_fn(config)
-    checkpointer = train_lib.Checkpointer(checkpoint_dir, keep=1000)
-    try:
-        abstract = train_lib.abstract_train_state(
-            make_state, jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+def check_backbone_init(config: ml_collections.ConfigDict, init_from: str | None) -> None:
+    """tiny / small / base need a pretrained backbone (the official configs start from
+    torchvision's ImageNet ResNet-50 or an FCOS3D ResNet-101-DCN): refuse a random one
+    unless config.train.allow_random_backbone (then warn)."""
+    if init_from or not str(config.model.backbone).startswith("resnet"):
+        return
+    if not config.train.get("allow_random_backbone", False):
+        raise ValueError(
+            f"config.model.backbone={config.model.backbone!r} would start from random weights "
+            "with a frozen stem, stage 1 and BatchNorm statistics: convert pretrained weights "
+            "with scripts/import_checkpoint.py (torchvision resnet50 for tiny, the FCOS3D "
+            "r101_dcn checkpoint for small / base) and pass --init_from DIR, or pass "
+            "--allow_random_backbone to train from scratch anyway"
         )
-        state, _ = checkpointer.restore(abstract, step)
-    finally:
-        checkpointer.close()
-    return state.variables, int(state.step)
+    logging.warning(
+        "training %s from a random backbone (--allow_random_backbone): its stem, stage 1 and "
+        "BatchNorm stay at their random initialisation",
+        config.model.backbone,
+    )
 
 
 # ------------------------------------------------------------------------------- main
 def train_and_evaluate(
-    config: ml_collections.ConfigDict, workdir: str, *, train_iterator: Iterator | None = None
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    *,
+    train_iterator: Iterator | None = None,
+    init_from: str | None = None,
 ) -> dict[str, Any]:
-    """Train for `config.train.steps` steps (resuming from WORKDIR/checkpoints if any),
+    """Train for `config.train.steps` steps (resuming from WORKDIR/checkpoints if any,
+    else starting from `init_from`'s model variables or a fresh initialisation),
     evaluating every `config.train.eval_every` steps and at the end.
 
     Returns {'step', 'loss' (last logged), 'eval': summary of the final evaluation}.
@@ -248,36 +264,52 @@ def train_and_evaluate(
     mesh = train_lib.make_mesh(config)
     train_lib.check_batch_size(config, mesh)
 
+    # -- checkpoint: resume from the latest complete one, else start fresh
+    checkpointer = train_lib.Checkpointer(
+        os.path.join(workdir, "checkpoints"), keep=int(t.keep_checkpoints)
+    )
+    resuming = checkpointer.latest_step() is not None
+    if not resuming:  # before any data work: a random ResNet is refused at once
+        try:
+            check_backbone_init(config, init_from)
+        except ValueError:
+            checkpointer.close()
+            raise
+
     # -- input
     check_image_size(config)
     iterator = train_iterator if train_iterator is not None else make_train_iterator(config)
 
     # -- model and optimiser (shapes first: nothing is allocated twice)
-    tx, make_state = _optimizer_and_state_fn(config)
-
-    # -- checkpoint: resume from the latest complete one, else start fresh
-    checkpointer = train_lib.Checkpointer(
-        os.path.join(workdir, "checkpoints"), keep=int(t.keep_checkpoints)
-    )
+    tx, make_state = train_lib.optimizer_and_state_fn(config)
     restore_sharding = (
         train_lib.replicated_sharding(mesh)
         if mode == "jit"
         else jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     )
-    if checkpointer.latest_step() is not None:
+    if resuming:
         abstract_state = train_lib.abstract_train_state(make_state, restore_sharding)
         state, data_state = checkpointer.restore(abstract_state)
         if data_state is not None:
             iterator.set_state(data_state)
         logging.info("resumed from step %d", int(state.step))
+        if init_from:
+            logging.info("--init_from %s ignored: resuming %s", init_from, workdir)
     else:
-        state = make_state()
+        if init_from:
+            variables, _ = checkpoint_lib.load_variables(init_from, config)
+            _, make_state_from = train_lib.optimizer_and_state_fn(config, variables)
+            state = make_state_from()
+            logging.info("initialised from %s", init_from)
+        else:
+            state = make_state()
     first_step = int(state.step)
     state = train_lib.place_state(state, mesh, mode)
 
     # -- update
     train_step = train_lib.make_train_step(config, tx, mesh)
     writer = MetricWriter(workdir)
+    limit_warnings = train_lib.LimitWarnings(config)
     bar = _progress_bar(int(t.steps), first_step)
     predict_fn = None
     last_loss = float("nan")
@@ -298,6 +330,7 @@ def train_and_evaluate(
             window_clips += int(t.batch_size)
             metrics = train_lib.unreplicate(jax.device_get(metrics), mode)
             train_lib.check_nonfinite(metrics, config, step)
+            limit_warnings.check(metrics, step)
             last_loss = float(metrics["loss"])
             if step % int(t.log_every) == 0 or step == int(t.steps) or step == first_step + 1:
                 elapsed = time.perf_counter() - window_start
@@ -379,8 +412,10 @@ def main(argv):
         raise app.UsageError("--config and --workdir are required")
     if _DISTRIBUTED.value:
         config.parallel.distributed = True
+    if _ALLOW_RANDOM_BACKBONE.value:
+        config.train.allow_random_backbone = True
     quiet_logs()
-    result = train_and_evaluate(config, _WORKDIR.value)
+    result = train_and_evaluate(config, _WORKDIR.value, init_from=_INIT_FROM.value)
     print(json.dumps({"step": result["step"], "eval": result["eval"]}), flush=True)
 
 

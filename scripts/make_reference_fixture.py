@@ -8,7 +8,9 @@ size of its README for both releases and writes tests/fixtures/reference/:
 - 66b65f3/ (the pinned commit): meta.json, official_ref.npz, official_ckpt.pth as written;
 - 68e6af5/ (the 2022 release of the published checkpoints; same seed, so the same weights
   and inputs, checked here): meta.json and official_ref_subset.npz, only the per-stage
-  inputs, outputs, shifts, layer outputs and float64 outputs (the weights are 66b65f3's).
+  inputs, outputs, shifts, layer outputs and float64 outputs (the weights are 66b65f3's);
+- official_keys.json: key names and shapes of the official full-size tiny / small / base
+  and of torchvision's ResNet-50 (scripts/official_keys_fixture.py, in the official venv).
 """
 
 from __future__ import annotations
@@ -80,6 +82,19 @@ def main() -> None:
             os.path.join(dest, "official_ref_subset.npz"),
             **{k: v1[k] for k in subset_keys(list(v1.files))},
         )
+    subprocess.run(
+        [
+            python,
+            os.path.join(here, "official_keys_fixture.py"),
+            "--reference",
+            args.reference,
+            "--src",
+            sources["66b65f3"],
+            "--out",
+            os.path.join(args.out, "official_keys.json"),
+        ],
+        check=True,
+    )
     print(f"wrote {os.path.abspath(args.out)}")
 
 

@@ -99,10 +99,10 @@ def main(argv):
     for name in ("config", "checkpoint_dir", "input", "output"):
         if values[name].value is None:
             raise app.UsageError(f"--{name} is required")
-    from experiments.train import load_variables
+    from bevjax.checkpoint import load_variables
 
     config = values.config
-    variables, step = load_variables(config, values.checkpoint_dir, values.step)
+    variables, step = load_variables(values.checkpoint_dir, config, values.step)
     result = predict_mcap(
         config,
         variables,

@@ -235,3 +235,78 @@ def test_dcn_bottleneck_keeps_mmcv_parameter_names():
     assert set(conv2) == {"kernel", "conv_offset"}
     assert conv2["conv_offset"]["kernel"].shape == (3, 3, 4, 27)
     assert block.apply(variables, x).shape == (1, 4, 4, 16)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_dcnv2_gradients_match_finite_differences_of_the_reference(stride):
+    """Gradients of the input, the kernel and the offset / mask conv against central
+    differences of the float64 per-pixel mmcv transcription (torchvision's deform_conv2d
+    needs compiled ops, which the CPU reference environment lacks)."""
+    r = np.random.default_rng(5 + stride)
+    x = r.normal(size=(1, 5, 4, 2))
+    dcn = backbone.ModulatedDeformConv(3, stride=stride)
+    variables = dcn.init(jax.random.key(0), x.astype(np.float32))
+    params = {
+        "kernel": r.normal(size=(3, 3, 2, 3)),
+        "conv_offset": {"kernel": 0.4 * r.normal(size=(3, 3, 2, 27)), "bias": r.normal(size=27)},
+    }
+    assert jax.tree.structure(params) == jax.tree.structure(variables["params"])
+    weights = r.normal(size=dcn.apply(variables, x.astype(np.float32)).shape[1:])
+
+    def loss_np(x_, params_):
+        out = modulated_deform_conv_np(
+            x_[0],
+            (params_["conv_offset"]["kernel"], params_["conv_offset"]["bias"]),
+            params_["kernel"],
+            stride,
+        )
+        return float(np.sum(out * weights))
+
+    def loss_jax(x_, params_):
+        return jnp.sum(dcn.apply({"params": params_}, x_)[0] * weights)
+
+    as32 = lambda t: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), t)  # noqa: E731
+    grad_x, grad_p = jax.grad(loss_jax, argnums=(0, 1))(as32(x), as32(params))
+    eps = 1e-6
+
+    def numeric(get, put, count=None):
+        flat = get().reshape(-1)
+        picks = range(flat.size) if count is None else r.choice(flat.size, count, replace=False)
+        out = {}
+        for i in picks:
+            plus, minus = flat.copy(), flat.copy()
+            plus[i] += eps
+            minus[i] -= eps
+            out[i] = (put(plus) - put(minus)) / (2 * eps)
+        return out
+
+    def check(analytic, estimates):
+        analytic = np.asarray(analytic, np.float64).reshape(-1)
+        for i, value in estimates.items():
+            np.testing.assert_allclose(analytic[i], value, rtol=2e-3, atol=2e-3)
+
+    check(grad_x, numeric(lambda: x, lambda v: loss_np(v.reshape(x.shape), params)))
+    for path, count in (
+        (("kernel",), None),
+        (("conv_offset", "bias"), None),
+        (("conv_offset", "kernel"), 40),
+    ):
+
+        def get(path=path):
+            node = params
+            for p in path:
+                node = node[p]
+            return node
+
+        def put(v, path=path):
+            changed = jax.tree.map(lambda a: a, params)
+            node = changed
+            for p in path[:-1]:
+                node = node[p]
+            node[path[-1]] = v.reshape(get(path).shape)
+            return loss_np(x, changed)
+
+        analytic = grad_p
+        for p in path:
+            analytic = analytic[p]
+        check(analytic, numeric(get, put, count))

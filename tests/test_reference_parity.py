@@ -65,7 +65,12 @@ def test_pinned_commit_matches_every_stage(pinned_rows):
         assert (stage, "rotate_src_index") in names and (stage, "enc_in.shift") in names
         assert (stage, "enc.L2.out") in names  # every layer reads the same TSA value
     for stage in ("stage4", "stage5", "stage7"):
-        for name in ("all_cls_scores", "all_bbox_preds", "dec_out.inter_states", "decode.yaw (devkit)"):
+        for name in (
+            "all_cls_scores",
+            "all_bbox_preds",
+            "dec_out.inter_states",
+            "decode.yaw (devkit)",
+        ):
             assert (stage, name) in names
     for name in ("img_feats0", "layer1", "layer4"):
         assert ("backbone", name) in names
@@ -96,15 +101,18 @@ def test_the_release_switch_is_needed(pinned, release_2022):
     assert {r.stage for r in rows if not r.ok and r.name == "bev_embed"} == missed
 
 
+ENCODER = "pts_bbox_head.transformer.encoder.layers."
+
+
 @pytest.mark.parametrize(
     "key, index",
     [
-        ("pts_bbox_head.transformer.encoder.layers.1.attentions.0.sampling_offsets.weight", (5, 7)),
-        ("pts_bbox_head.transformer.encoder.layers.0.attentions.1.deformable_attention.value_proj.weight", (3, 2)),
-        ("pts_bbox_head.reg_branches.5.4.bias", (6,)),  # the official sin(yaw) of the last layer
+        (ENCODER + "1.attentions.0.sampling_offsets.weight", (5, 7)),
+        (ENCODER + "0.attentions.1.deformable_attention.value_proj.weight", (3, 2)),
+        ("pts_bbox_head.reg_branches.5.4.bias", (6,)),  # the official sin(yaw), last layer
         ("img_backbone.layer3.0.conv2.weight", (1, 2, 1, 0)),
     ],
-)  # fmt: skip
+)
 def test_a_perturbed_weight_fails(pinned, key, index):
     state_dict = dict(pinned.state_dict)
     weights = np.array(state_dict[key], copy=True)

@@ -6,6 +6,7 @@ import os
 
 import pytest
 
+from bevjax import config as config_lib
 from experiments import sweep
 from experiments.configs import paper_tables
 
@@ -76,14 +77,16 @@ def test_overrides_are_typed_and_checked():
         sweep.load_table(f"{TABLES}/table_frames.py"),
         "3",
         ["tiny"],
-        sweep.parse_overrides(["train.steps=12", "data.root=/data/nuscenes", "model.bev_hw=[4,4]"]),
+        config_lib.parse_overrides(
+            ["train.steps=12", "data.root=/data/nuscenes", "model.bev_hw=[4,4]"]
+        ),
     )
     assert config.train.steps == 12 and config.data.root == "/data/nuscenes"
     assert config.model.bev_hw == (4, 4) and config.model.preset == "tiny"
     with pytest.raises(KeyError, match="trian"):
-        sweep.apply_overrides(config, {"trian.steps": 1})
+        config_lib.apply_overrides(config, {"trian.steps": 1})
     with pytest.raises(ValueError, match="KEY=VALUE"):
-        sweep.parse_overrides(["train.steps"])
+        config_lib.parse_overrides(["train.steps"])
 
 
 def test_interrupted_sweep_marks_pending_rows_and_resumes(tmp_path):

@@ -265,3 +265,25 @@ def test_incomplete_checkpoint_is_never_restored(config, setup, tmp_path):
 def test_device_batch_drops_strings_and_narrows_float64():
     batch = train.device_batch(_clip_batch(np.random.default_rng(0), 2))
     assert "sample_token" not in batch and batch["bev2global"].dtype == np.float32
+
+
+def test_limit_counts_are_reported_and_warned_once(config, setup, caplog):
+    """GT boxes dropped by data.max_gt (and SCA hits beyond the capacity) are counted in
+    the step's metrics and warned about once, not dropped silently."""
+    tx, make_state = setup
+    step = jax.jit(
+        lambda s, b: train.train_step(s, b, config=config, tx=tx, forward=_stand_in_forward)
+    )
+    batch = _clip_batch(np.random.default_rng(3), 8)
+    batch["gt_truncated"] = np.zeros((8, FRAMES), np.int32)
+    batch["gt_truncated"][2] = [9, 3]  # only the trained (last) frame counts
+    batch["gt_truncated"][5, -1] = 2
+    _, metrics = step(make_state(), train.device_batch(batch))
+    assert int(metrics["gt_truncated"]) == 5
+    warnings = train.LimitWarnings(config)
+    with caplog.at_level("WARNING"):
+        first = warnings.check({"gt_truncated": 5, "sca_overflow": 0}, step=7)
+        again = warnings.check({"gt_truncated": 4, "sca_overflow": 12}, step=8)
+    assert len(first) == 1 and "5 GT boxes" in first[0] and "max_gt=64" in first[0]
+    assert len(again) == 1 and "12 hit (query, camera) pairs" in again[0]
+    assert warnings.check({"gt_truncated": 1, "sca_overflow": 1}, step=9) == []

@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+from bevjax import checkpoint as checkpoint_lib
 from bevjax import train as train_lib
 from experiments import train as train_script
 from experiments.configs import synthetic
@@ -182,7 +183,7 @@ def test_nonfinite_stop_keeps_last_good_checkpoint(data_root, tmp_path):
         train_script.train_and_evaluate(config, workdir, train_iterator=iterator)
     checkpoints = os.path.join(workdir, "checkpoints")
     assert train_lib.Checkpointer(checkpoints).all_steps() == [2]
-    variables, step = train_script.load_variables(config, checkpoints)
+    variables, step = checkpoint_lib.load_variables(checkpoints, config)
     assert step == 2
     import jax
 
@@ -276,3 +277,33 @@ def test_extrinsics_noise_evaluation_is_seeded_and_changes_detections(data_root,
     noisy_boxes = [d["translation"] for d in noisy["results"][token]]
     assert not np.allclose(boxes, noisy_boxes)
     assert noisy["results"] == again["results"]
+
+
+def test_a_random_resnet_is_refused_before_any_data_work(tmp_path):
+    from experiments.configs import bevformer
+
+    config = bevformer.get_config("tiny,local")
+    config.data.root = str(tmp_path / "no_dataset_here")
+    with pytest.raises(ValueError, match="import_checkpoint.py"):
+        train_script.train_and_evaluate(config, str(tmp_path / "run"))
+    config.train.allow_random_backbone = True
+    train_script.check_backbone_init(config, None)  # allowed (with a warning)
+
+
+def test_init_from_starts_from_the_given_variables(data_root, tmp_path):
+    """One step at learning rate 0 from an imported-style variables checkpoint: the
+    saved model is exactly the given variables (and not the seed's initialisation)."""
+    import jax
+
+    from bevjax import predict
+
+    config = smoke_config(data_root, steps=1)
+    config.train.learning_rate = 0.0
+    given = jax.tree.map(lambda x: np.asarray(x) + 0.01, predict.init_params(config, 5))
+    source = checkpoint_lib.save_variables(str(tmp_path / "given"), given, config)
+    workdir = str(tmp_path / "run")
+    train_script.train_and_evaluate(config, workdir, init_from=source)
+    trained, step = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
+    assert step == 1
+    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), b), trained, given)
+    assert all(jax.tree.leaves(same))

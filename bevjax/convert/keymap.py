@@ -287,6 +287,7 @@ def import_state_dict(
     config: Any,
     *,
     init_variables: Mapping[str, Any] | None = None,
+    fill_missing: bool = True,
 ) -> tuple[dict[str, Any], ImportReport]:
     """Official tensors -> bevjax variables {'params', 'batch_stats'} of `config.model`.
 
@@ -296,6 +297,8 @@ def import_state_dict(
       config: the bevjax config whose model receives the weights (e.g. `reference_config`).
       init_variables: values for the parameters no key fills (default: a fresh
         `init_params(config, config.seed)`, made only when something is missing).
+      fill_missing: False leaves the missing parameters out of the returned tree (a
+        caller that refuses an incomplete import need not initialise a model).
 
     Returns:
       (variables, report) with float32 numpy leaves (batch_stats too). Keys that nothing
@@ -353,7 +356,7 @@ def import_state_dict(
         report.imported[key] = path
     report.missing = sorted(p for p in expected if p not in values)
 
-    if report.missing:
+    if report.missing and fill_missing:
         if init_variables is None:
             init_variables = predict.init_params(config, int(config.get("seed", 0)))
         fresh = {

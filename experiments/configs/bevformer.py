@@ -5,7 +5,16 @@ r"""BEVFormer tiny / small / base on nuScenes (SPEC 1, the paper's main table).
 
 Presets: tiny, small, base; options after a comma: `static` (BEVFormer-S,
 temporal=False), `mini` (v1.0-mini), `local` (a few steps on one device for a quick
-check), e.g. `base,static` or `tiny,mini,local`.
+check), `reference` (every official-compatibility switch: for official checkpoints,
+`bevjax.convert.reference_config`), `legacy_shift` (with `reference`: the 2022 release
+that trained the published checkpoints), e.g. `base,static`, `tiny,mini,local` or
+`base,reference,legacy_shift`:
+
+  python -m scripts.import_checkpoint --preset base --legacy_shift \
+      --checkpoint bevformer_r101_dcn_24ep.pth --out ckpts/bevformer_base
+  python -m experiments.evaluate \
+      --config experiments/configs/bevformer.py:base,reference,legacy_shift \
+      --config.data.root=/data/nuscenes --checkpoint ckpts/bevformer_base --out_dir /tmp/eval
 
 Schedule as the reference: 24 epochs of the 28130 training samples at a global batch
 of 8 clips (1 per GPU on 8 GPUs) = 84390 steps; AdamW 2e-4, backbone x0.1, weight
@@ -19,6 +28,7 @@ from __future__ import annotations
 import ml_collections
 
 from bevjax.config import get_config as base_config
+from bevjax.convert import apply_reference_switches
 
 TRAIN_SAMPLES = 28130  # nuScenes v1.0-trainval train split keyframes
 EPOCHS = 24
@@ -28,11 +38,15 @@ def get_config(arg: str = "tiny") -> ml_collections.ConfigDict:
     preset, *options = arg.split(",")
     if preset not in ("tiny", "small", "base"):
         raise ValueError(f"bevformer.py: unknown preset {preset!r} (tiny, small, base)")
-    unknown = set(options) - {"static", "mini", "local"}
+    unknown = set(options) - {"static", "mini", "local", "reference", "legacy_shift"}
     if unknown:
         raise ValueError(f"bevformer.py: unknown options {sorted(unknown)} in {arg!r}")
+    if "legacy_shift" in options and "reference" not in options:
+        raise ValueError("bevformer.py: legacy_shift is an option of reference")
     config = base_config(preset)
     config.seed = 0
+    if "reference" in options:
+        apply_reference_switches(config, legacy_shift="legacy_shift" in options)
 
     d = config.data
     d.source = "nuscenes"

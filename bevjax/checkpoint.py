@@ -1,0 +1,218 @@
+"""Model-variables checkpoints: what `scripts/import_checkpoint.py` writes and what
+`experiments.evaluate --checkpoint`, `experiments.train --init_from`, the demo and
+`scripts/predict_mcap.py` read (with `make_predict_fn` for inference).
+
+Two kinds of directory hold model variables ({'params', 'batch_stats'}):
+- a *variables checkpoint* (`save_variables`): `bevjax_variables.json` (format, the config
+  the variables belong to, free metadata such as an import report) and `variables/` (an
+  orbax PyTree checkpoint), written into a temporary directory and renamed when complete,
+  so a killed save never leaves a directory that looks complete;
+- a *training checkpoint* directory (`bevjax.train.Checkpointer`, WORKDIR/checkpoints):
+  the model variables of its latest (or a chosen) step are read out of the TrainState.
+
+`load_variables(path, config)` takes either and restores into the shapes of
+`config.model` (a clear error names the first parameter that does not fit).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+FORMAT = "bevjax-variables"
+FORMAT_VERSION = 1
+MANIFEST = "bevjax_variables.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, incomplete or does not fit the config."""
+
+
+def _abstract_variables(config: ml_collections.ConfigDict) -> dict[str, Any]:
+    from bevjax import predict
+
+    return jax.eval_shape(lambda r: predict.init_params(config, r), jax.random.key(0))
+
+
+def _path_of(path: tuple) -> str:
+    return "/".join(str(getattr(k, "key", k)) for k in path)
+
+
+def _check_fits(variables: Any, abstract: Any, source: str) -> None:
+    have = {_path_of(p): np.shape(x) for p, x in jax.tree_util.tree_flatten_with_path(variables)[0]}
+    want = {_path_of(p): x.shape for p, x in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    missing = sorted(set(want) - set(have))
+    extra = sorted(set(have) - set(want))
+    wrong = sorted(p for p in set(want) & set(have) if tuple(have[p]) != tuple(want[p]))
+    if missing or extra or wrong:
+        details = []
+        if missing:
+            details.append(f"missing {missing[:3]}{' ...' if len(missing) > 3 else ''}")
+        if extra:
+            details.append(f"not in the model {extra[:3]}{' ...' if len(extra) > 3 else ''}")
+        if wrong:
+            p = wrong[0]
+            details.append(
+                f"{p} is {list(have[p])} in the checkpoint, {list(want[p])} in the model"
+            )
+        raise CheckpointError(
+            f"{source} does not fit config.model ({'; '.join(details)}): is the config the "
+            "one the checkpoint was made with?"
+        )
+
+
+def is_variables_checkpoint(path: str) -> bool:
+    return os.path.isfile(os.path.join(path, MANIFEST))
+
+
+def save_variables(
+    directory: str,
+    variables: Mapping[str, Any],
+    config: ml_collections.ConfigDict,
+    metadata: Mapping[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+) -> str:
+    """Write `variables` ({'params', 'batch_stats'}) of `config` as a variables checkpoint.
+
+    Atomic: everything goes into a sibling temporary directory that is renamed to
+    `directory` at the end. An existing `directory` is an error unless `overwrite`.
+    Returns the absolute path.
+    """
+    import orbax.checkpoint as ocp
+
+    directory = os.path.abspath(directory)
+    if os.path.exists(directory) and not overwrite:
+        raise FileExistsError(f"{directory} exists (pass overwrite=True to replace it)")
+    _check_fits(variables, _abstract_variables(config), "the variables to save")
+    parent = os.path.dirname(directory)
+    os.makedirs(parent, exist_ok=True)
+    staging = tempfile.mkdtemp(prefix=os.path.basename(directory) + ".partial-", dir=parent)
+    try:
+        arrays = jax.tree.map(lambda x: np.asarray(x), dict(variables))
+        checkpointer = ocp.StandardCheckpointer()
+        checkpointer.save(os.path.join(staging, "variables"), arrays)
+        checkpointer.wait_until_finished()
+        checkpointer.close()
+        manifest = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "config": json.loads(config.to_json()),
+            "metadata": dict(metadata or {}),
+        }
+        with open(os.path.join(staging, MANIFEST), "w") as f:
+            json.dump(manifest, f, indent=1, default=str)
+        if os.path.exists(directory):
+            shutil.rmtree(directory)
+        os.replace(staging, directory)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return directory
+
+
+def read_manifest(path: str) -> dict[str, Any]:
+    """The manifest of a variables checkpoint (format, config, metadata)."""
+    manifest_path = os.path.join(path, MANIFEST)
+    try:
+        with open(manifest_path) as f:
+            manifest = json.load(f)
+    except FileNotFoundError:
+        raise CheckpointError(
+            f"{path}: not a bevjax variables checkpoint (no {MANIFEST})"
+        ) from None
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{manifest_path}: corrupt manifest ({error})") from None
+    if manifest.get("format") != FORMAT:
+        raise CheckpointError(
+            f"{manifest_path}: format {manifest.get('format')!r}, expected {FORMAT!r}"
+        )
+    if int(manifest.get("version", 0)) > FORMAT_VERSION:
+        raise CheckpointError(
+            f"{manifest_path}: version {manifest['version']} is newer than this bevjax "
+            f"({FORMAT_VERSION})"
+        )
+    return manifest
+
+
+def load_config(path: str) -> ml_collections.ConfigDict:
+    """The config stored with a variables checkpoint (the one it was made for)."""
+    return ml_collections.ConfigDict(read_manifest(path)["config"])
+
+
+def _warn_if_model_differs(path: str, stored: Mapping[str, Any], config) -> None:
+    """Same shapes but other switches (e.g. an official checkpoint run with the exact
+    warp): allowed, since that may be the experiment, but said."""
+    import logging
+
+    ours = json.loads(config.model.to_json())
+    theirs = stored.get("model", {})
+    differ = sorted(k for k in ours if k in theirs and ours[k] != theirs[k])
+    if differ:
+        logging.warning(
+            "%s was made for a config whose model differs in %s; running it with this config",
+            path,
+            ", ".join(f"{k}={theirs[k]!r} (now {ours[k]!r})" for k in differ[:8]),
+        )
+
+
+def load_variables(
+    path: str, config: ml_collections.ConfigDict, step: int | None = None
+) -> tuple[dict[str, Any], int | None]:
+    """Model variables {'params', 'batch_stats'} from a variables checkpoint or a training
+    checkpoint directory -> (variables, step; None for a variables checkpoint), on the
+    first local device, in the shapes of `config.model`."""
+    import orbax.checkpoint as ocp
+
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    abstract = _abstract_variables(config)
+    if is_variables_checkpoint(path):
+        _warn_if_model_differs(path, read_manifest(path)["config"], config)
+        if step is not None:
+            raise CheckpointError(f"{path} is a variables checkpoint: it has no steps")
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        target = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract
+        )
+        checkpointer = ocp.StandardCheckpointer()
+        try:
+            stored = checkpointer.metadata(os.path.join(path, "variables"))
+            stored_tree = getattr(stored, "item_metadata", stored)
+            stored_tree = getattr(stored_tree, "tree", stored_tree)
+            _check_fits(stored_tree, abstract, path)
+            variables = checkpointer.restore(os.path.join(path, "variables"), target)
+        finally:
+            checkpointer.close()
+        return dict(variables), None
+    return _load_training_variables(path, config, step)
+
+
+def _load_training_variables(
+    checkpoint_dir: str, config: ml_collections.ConfigDict, step: int | None
+) -> tuple[dict[str, Any], int]:
+    from bevjax import train as train_lib
+
+    _, make_state = train_lib.optimizer_and_state_fn(config)
+    checkpointer = train_lib.Checkpointer(checkpoint_dir, keep=1000)
+    try:
+        if checkpointer.latest_step() is None:
+            raise CheckpointError(
+                f"{checkpoint_dir}: neither a variables checkpoint ({MANIFEST}) nor a training "
+                "checkpoint directory with a complete step"
+            )
+        abstract = train_lib.abstract_train_state(
+            make_state, jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        )
+        state, _ = checkpointer.restore(abstract, step)
+    finally:
+        checkpointer.close()
+    return state.variables, int(state.step)
