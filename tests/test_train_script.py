@@ -89,6 +89,23 @@ def test_checkpoint_evaluation_reproduces_the_final_eval(data_root, uninterrupte
         np.testing.assert_allclose(metrics[key], result["eval"][key], rtol=1e-6, err_msg=key)
 
 
+def test_a_variables_checkpoint_evaluates_like_its_training_checkpoint(
+    data_root, uninterrupted, tmp_path
+):
+    """What scripts/import_checkpoint.py writes (a variables checkpoint) is read by
+    experiments/evaluate.py --checkpoint like a training checkpoint directory."""
+    from experiments import evaluate as evaluate_cli
+
+    workdir, result = uninterrupted
+    config = smoke_config(data_root)
+    variables, _ = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
+    exported = checkpoint_lib.save_variables(str(tmp_path / "exported"), variables, config)
+    metrics, extra = evaluate_cli.evaluate_checkpoint(exported, config, "val")
+    assert extra["checkpoint_step"] is None
+    for key in ("NDS", "mAP", "mATE", "mAVE"):
+        np.testing.assert_allclose(metrics[key], result["eval"][key], rtol=1e-6, err_msg=key)
+
+
 def test_blank_images_reach_the_model(data_root, uninterrupted):
     """--blank_images: grey cameras, all else as loaded, and the detections change (the
     smoke model reads its images)."""

@@ -144,19 +144,55 @@ def _intermediate(tree: Any, path: str) -> np.ndarray:
     return np.asarray(node["__call__"][0])
 
 
-def _row(stage, name, ours, ref32, ref64, floor, reference_scale=None) -> Row:
+def _row(stage, name, ours, ref32, ref64=None, floor=0.0, relative=None) -> Row:
+    """One compared quantity. `floor`: its own float64 floor; `relative`: for an
+    intermediate, a relative floor that scales with the quantity's magnitude."""
     ours = np.asarray(ours, np.float64)
     ref32 = np.asarray(ref32, np.float64)
     if ours.shape != ref32.shape:
         raise ValueError(f"{stage}.{name}: bevjax shape {ours.shape} vs official {ref32.shape}")
     diff32 = float(np.abs(ours - ref32).max()) if ours.size else 0.0
-    diff64 = (
-        float(np.abs(ours - np.asarray(ref64, np.float64)).max()) if ref64 is not None else math.nan
-    )
-    if reference_scale is not None:  # an intermediate: the output floor, relative
-        relative, magnitude = reference_scale
+    diff64 = math.nan
+    if ref64 is not None:
+        diff64 = float(np.abs(ours - np.asarray(ref64, np.float64)).max())
+    if relative is not None:
         floor = relative * max(float(np.abs(ref32).max()), 1e-12)
     return Row(stage, name, ours.shape, diff32, diff64, FLOOR_MULTIPLE * floor, floor)
+
+
+def _same_layout(x: np.ndarray) -> np.ndarray:
+    return x
+
+
+def _queries_first(x: np.ndarray) -> np.ndarray:
+    """bevjax [B, Q, C] -> the official decoder's [Q, B, C]."""
+    return np.transpose(x, (1, 0, 2))
+
+
+def _intermediate_map(num_encoder_layers: int, num_decoder_layers: int) -> list[tuple]:
+    """(official dump key, bevjax module path, layout) of the compared module outputs."""
+    encoder_l0 = (
+        ("tsa_out", "temporal_self_attn"),
+        ("norm0", "norm1"),
+        ("sca_out", "spatial_cross_attn"),
+        ("norm1", "norm2"),
+        ("ffn_out", "ffn"),
+    )
+    decoder_l0 = (
+        ("self_attn_out", "self_attn"),
+        ("norm0", "norm1"),
+        ("cross_attn_out", "cross_attn"),
+        ("norm1", "norm2"),
+        ("ffn_out", "ffn"),
+    )
+    pairs = [("can_bus_mlp_out", "encoder/can_bus_norm", _same_layout)]
+    pairs += [(f"enc.L0.{k}", f"encoder/layers_0/{p}", _same_layout) for k, p in encoder_l0]
+    pairs += [
+        (f"enc.L{i}.out", f"encoder/layers_{i}", _same_layout) for i in range(num_encoder_layers)
+    ]
+    pairs += [(f"dec.L0.{k}", f"head/layers_0/{p}", _queries_first) for k, p in decoder_l0]
+    pairs.append(("dec_in.reference_points_logits", "head/reference_points", lambda x: x[None]))
+    return pairs
 
 
 def compare_dump(
@@ -215,143 +251,54 @@ def compare_dump(
                 )
             )
         # Intermediates: the largest relative floor of this stage's outputs.
-        relative_floor = max(f["max_abs"] / max(f["ref_max_abs"], 1e-12) for f in floor.values())
-        enc_scale = (relative_floor, None)
+        relative = max(f["max_abs"] / max(f["ref_max_abs"], 1e-12) for f in floor.values())
 
         # -- geometry and alignment (exact integer / boolean quantities where they can be)
         if dump.has(f"{stage}.enc_in.shift"):
             shift = geometry.reference_history_shift(can_bus[0], bev_hw, tuple(m.pc_range))
-            rows.append(
-                _row(
-                    stage,
-                    "enc_in.shift",
-                    np.asarray(shift)[None],
-                    dump.get(f"{stage}.enc_in.shift"),
-                    None,
-                    1e-7,
-                )
-            )
+            official = dump.get(f"{stage}.enc_in.shift")
+            rows.append(_row(stage, "enc_in.shift", np.asarray(shift)[None], official, floor=1e-7))
         if dump.has(f"{stage}.rotate_src_index"):
-            num = bev_hw[0] * bev_hw[1]
-            cells = np.stack(
-                np.meshgrid(np.arange(bev_hw[1]), np.arange(bev_hw[0]), indexing="xy"), -1
-            )
-            index_map = (cells.reshape(num, 2) + 1).astype(np.float32)  # 0 = zero fill
+            # Rotate a map of (col + 1, row + 1): the copied cell of every output, 0 = fill.
+            cols, rows_ = np.meshgrid(np.arange(bev_hw[1]), np.arange(bev_hw[0]), indexing="xy")
+            index_map = np.stack([cols, rows_], -1).reshape(-1, 2).astype(np.float32) + 1
             rotated = geometry.reference_rotate_history(
                 jnp.asarray(index_map), can_bus[0, 17], bev_hw, tuple(m.rotate_center)
             )
-            ours = np.asarray(rotated).reshape(bev_hw[0], bev_hw[1], 2) - 1
-            rows.append(
-                _row(
-                    stage,
-                    "rotate_src_index",
-                    ours,
-                    dump.get(f"{stage}.rotate_src_index"),
-                    None,
-                    0.0,
-                )
-            )
+            ours = np.asarray(rotated).reshape(*bev_hw, 2) - 1
+            official = dump.get(f"{stage}.rotate_src_index")
+            rows.append(_row(stage, "rotate_src_index", ours, official))
         if dump.has(f"{stage}.bev_mask"):
-            pillars = geometry.pillar_points(*bev_hw, tuple(m.pc_range), m.num_pillar_heights)
+            depth = m.num_pillar_heights
+            pillars = geometry.pillar_points(*bev_hw, tuple(m.pc_range), depth)
             uv, valid = geometry.project_to_cameras(pillars.reshape(-1, 3), lidar2img[0], img_hw)
             num_cams = lidar2img.shape[1]
-            valid = np.asarray(valid).reshape(num_cams, 1, -1, m.num_pillar_heights)
-            rows.append(_row(stage, "bev_mask", valid, dump.get(f"{stage}.bev_mask"), None, 0.0))
-            uv = np.asarray(uv).reshape(num_cams, 1, -1, m.num_pillar_heights, 2)
-            ref_uv = dump.get(f"{stage}.reference_points_cam")
-            hit = dump.get(f"{stage}.bev_mask")[..., None] & np.ones(2, bool)
+            hits = dump.get(f"{stage}.bev_mask")
+            valid = np.asarray(valid).reshape(num_cams, 1, -1, depth)
+            rows.append(_row(stage, "bev_mask", valid, hits))
+            uv = np.asarray(uv).reshape(num_cams, 1, -1, depth, 2)
+            official = dump.get(f"{stage}.reference_points_cam")
+            hit = hits[..., None] & np.ones(2, bool)  # behind-camera points are not compared
             rows.append(
-                _row(
-                    stage,
-                    "reference_points_cam (hits)",
-                    uv[hit],
-                    ref_uv[hit],
-                    None,
-                    0.0,
-                    (1e-6, None),
-                )
+                _row(stage, "reference_points_cam (hits)", uv[hit], official[hit], relative=1e-6)
             )
 
-        # -- intermediates of the encoder (and decoder), captured from bevjax's modules
-        pairs = [("can_bus_mlp_out", "encoder/can_bus_norm", lambda x: x)]
-        for official, ours in (
-            ("tsa_out", "temporal_self_attn"),
-            ("norm0", "norm1"),
-            ("sca_out", "spatial_cross_attn"),
-            ("norm1", "norm2"),
-            ("ffn_out", "ffn"),
-        ):
-            pairs.append((f"enc.L0.{official}", f"encoder/layers_0/{ours}", lambda x: x))
-        pairs += [
-            (f"enc.L{i}.out", f"encoder/layers_{i}", lambda x: x)
-            for i in range(m.num_encoder_layers)
-        ]
-        for key, path, layout in pairs:
-            if dump.has(f"{stage}.{key}"):
-                rows.append(
-                    _row(
-                        stage,
-                        key,
-                        layout(_intermediate(intermediates, path)),
-                        dump.get(f"{stage}.{key}"),
-                        None,
-                        0.0,
-                        enc_scale,
-                    )
-                )
+        # -- module outputs, captured from bevjax's modules in the same call
+        for key, path, layout in _intermediate_map(m.num_encoder_layers, m.num_decoder_layers):
+            if dump.has(f"{stage}.{key}") and (info["full_head"] or not key.startswith("dec")):
+                ours = layout(_intermediate(intermediates, path))
+                rows.append(_row(stage, key, ours, dump.get(f"{stage}.{key}"), relative=relative))
         if info["full_head"]:
-            dec_scale = enc_scale
-            to_official = lambda x: np.transpose(x, (1, 0, 2))  # noqa: E731  [B, Q, C] -> [Q, B, C]
-            dec_pairs = [
-                ("dec.L0.self_attn_out", "head/layers_0/self_attn"),
-                ("dec.L0.norm0", "head/layers_0/norm1"),
-                ("dec.L0.cross_attn_out", "head/layers_0/cross_attn"),
-                ("dec.L0.norm1", "head/layers_0/norm2"),
-                ("dec.L0.ffn_out", "head/layers_0/ffn"),
-            ]
-            for key, path in dec_pairs:
-                if dump.has(f"{stage}.{key}"):
-                    rows.append(
-                        _row(
-                            stage,
-                            key,
-                            to_official(_intermediate(intermediates, path)),
-                            dump.get(f"{stage}.{key}"),
-                            None,
-                            0.0,
-                            dec_scale,
-                        )
-                    )
             if dump.has(f"{stage}.dec_out.inter_states"):
                 states = np.stack(
                     [
-                        to_official(_intermediate(intermediates, f"head/layers_{i}"))
+                        _queries_first(_intermediate(intermediates, f"head/layers_{i}"))
                         for i in range(m.num_decoder_layers)
                     ]
                 )
+                official = dump.get(f"{stage}.dec_out.inter_states")
                 rows.append(
-                    _row(
-                        stage,
-                        "dec_out.inter_states",
-                        states,
-                        dump.get(f"{stage}.dec_out.inter_states"),
-                        None,
-                        0.0,
-                        dec_scale,
-                    )
-                )
-            if dump.has(f"{stage}.dec_in.reference_points_logits"):
-                logits = _intermediate(intermediates, "head/reference_points")[None]
-                rows.append(
-                    _row(
-                        stage,
-                        "dec_in.reference_points_logits",
-                        logits,
-                        dump.get(f"{stage}.dec_in.reference_points_logits"),
-                        None,
-                        0.0,
-                        dec_scale,
-                    )
+                    _row(stage, "dec_out.inter_states", states, official, relative=relative)
                 )
             if dump.has(f"{stage}.decode.bboxes_gravity"):
                 rows.extend(_decode_rows(stage, out, dump, m, heads, floor))
@@ -444,14 +391,14 @@ def _backbone_rows(dump, variables, config, floor) -> list[Row]:
         )
     ]
     backbone = captured["image_backbone"]  # [B * N, h, w, c]: image 0 is row 0
-    relative = (floor["max_abs"] / floor["ref_max_abs"], None)
+    relative = floor["max_abs"] / floor["ref_max_abs"]
     for stage in range(1, 5):
         blocks = sorted(k for k in backbone if k.startswith(f"layer{stage}_"))
         last = max(blocks, key=lambda k: int(k.split("_")[1]))
         ours = np.transpose(np.asarray(backbone[last]["__call__"][0][:1]), (0, 3, 1, 2))
         key = f"backbone.layer{stage}"
         if dump.has(key):
-            rows.append(_row("backbone", f"layer{stage}", ours, dump.get(key), None, 0.0, relative))
+            rows.append(_row("backbone", f"layer{stage}", ours, dump.get(key), relative=relative))
     return rows
 
 
