@@ -16,6 +16,7 @@ Two kinds of directory hold model variables ({'params', 'batch_stats'}):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -216,3 +217,54 @@ def _load_training_variables(
     finally:
         checkpointer.close()
     return state.variables, int(state.step)
+
+
+# ------------------------------------------------------------------ import
+def _sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def import_official_checkpoint(
+    checkpoint: str,
+    out: str,
+    config,
+    *,
+    allow_missing: bool = False,
+    overwrite: bool = False,
+) -> dict:
+    """What scripts/import_checkpoint.py does: read an official `checkpoint` (.pth, torch
+    zip format, never executed), map it onto `config.model` (`convert.import_state_dict`)
+    and write the variables checkpoint `out` with the import report in its metadata.
+
+    Returns the report (its text summary, the source, its sha256, counts, missing,
+    unused). Raises
+    ValueError when parameters are missing and not `allow_missing`, and
+    `convert.CheckpointMismatchError` on a tensor that does not fit; nothing is written
+    then.
+    """
+    from bevjax import convert
+
+    state_dict = convert.read_torch_checkpoint(checkpoint)
+    variables, report = convert.import_state_dict(state_dict, config, fill_missing=allow_missing)
+    if report.missing and not allow_missing:
+        raise ValueError(
+            f"{report.summary()}\n{len(report.missing)} bevjax parameters have no source in "
+            f"{checkpoint}; pass --allow_missing to keep them freshly initialised (e.g. when "
+            "importing a backbone alone)"
+        )
+    summary = {
+        "report": report.summary(),
+        "source": os.path.abspath(checkpoint),
+        "source_sha256": _sha256(checkpoint),
+        "imported": len(report.imported),
+        "ignored": len(report.ignored),
+        "missing": report.missing,
+        "unused": report.unused,
+    }
+    metadata = {"import_report": {k: v for k, v in summary.items() if k != "report"}}
+    save_variables(out, variables, config, metadata, overwrite=overwrite)
+    return summary

@@ -22,7 +22,6 @@ variables and the config; `experiments.evaluate --checkpoint DIR`, `experiments.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import sys
@@ -44,75 +43,32 @@ _ALLOW_MISSING = flags.DEFINE_bool(
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace an existing --out.")
 
 
-def _sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def import_checkpoint(
-    checkpoint: str,
-    out: str,
-    config,
-    *,
-    allow_missing: bool = False,
-    overwrite: bool = False,
-) -> dict:
-    """Read `checkpoint`, map it onto `config.model`, write `out`. Returns the report as a
-    dict (imported / missing / unused / ignored counts and lists). Raises ValueError when
-    parameters are missing and not `allow_missing` (nothing is written then)."""
-    from bevjax import checkpoint as checkpoint_lib
-    from bevjax import convert
-
-    state_dict = convert.read_torch_checkpoint(checkpoint)
-    variables, report = convert.import_state_dict(state_dict, config, fill_missing=allow_missing)
-    print(report.summary(), flush=True)
-    if report.missing and not allow_missing:
-        raise ValueError(
-            f"{len(report.missing)} bevjax parameters have no source in {checkpoint} (first: "
-            f"{report.missing[0]}); pass --allow_missing to keep them freshly initialised "
-            "(e.g. when importing a backbone alone)"
-        )
-    summary = {
-        "source": os.path.abspath(checkpoint),
-        "source_sha256": _sha256(checkpoint),
-        "imported": len(report.imported),
-        "ignored": len(report.ignored),
-        "missing": report.missing,
-        "unused": report.unused,
-    }
-    checkpoint_lib.save_variables(
-        out, variables, config, {"import_report": summary}, overwrite=overwrite
-    )
-    return summary
-
-
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     for name in ("preset", "checkpoint", "out"):
         if flags.FLAGS[name].value is None:
             raise app.UsageError(f"--{name} is required")
+    from bevjax.checkpoint import import_official_checkpoint
     from bevjax.config import apply_overrides, parse_overrides
-    from bevjax.convert import reference_config
+    from bevjax.convert import CheckpointMismatchError, reference_config
 
     config = reference_config(
         _PRESET.value, _BEV_SIZE.value, _NUM_QUERY.value, legacy_shift=_LEGACY_SHIFT.value
     )
     apply_overrides(config, parse_overrides(_SET.value))
     try:
-        summary = import_checkpoint(
+        summary = import_official_checkpoint(
             _CHECKPOINT.value,
             _OUT.value,
             config,
             allow_missing=_ALLOW_MISSING.value,
             overwrite=_OVERWRITE.value,
         )
-    except (ValueError, FileNotFoundError, FileExistsError) as error:
+    except (ValueError, CheckpointMismatchError, FileNotFoundError, FileExistsError) as error:
         print(f"import_checkpoint: {error}", file=sys.stderr)
         sys.exit(1)
+    print(summary.pop("report"))
     print(json.dumps({"out": os.path.abspath(_OUT.value), **summary}, indent=1))
 
 

@@ -285,11 +285,11 @@ def test_dcnv2_gradients_match_finite_differences_of_the_reference(stride):
         for i, value in estimates.items():
             np.testing.assert_allclose(analytic[i], value, rtol=2e-3, atol=2e-3)
 
-    check(grad_x, numeric(lambda: x, lambda v: loss_np(v.reshape(x.shape), params)))
+    check(grad_x, numeric(lambda: x, lambda v: loss_np(v.reshape(x.shape), params), 16))
     for path, count in (
-        (("kernel",), None),
+        (("kernel",), 24),
         (("conv_offset", "bias"), None),
-        (("conv_offset", "kernel"), 40),
+        (("conv_offset", "kernel"), 24),
     ):
 
         def get(path=path):

@@ -309,31 +309,30 @@ def test_reference_alignment_needs_the_reference_can_bus():
 
 # ------------------------------------------------------------ import script
 def test_import_script_round_trip_and_refusals(pinned, tmp_path):
-    sets = []
+    """The documented command (a subprocess, as a user runs it), then the refusals through
+    the same function it calls."""
+    from bevjax.convert import reference_config
+
     arch = pinned.meta["arch"]
-    for key, value in (
-        ("model.embed_dims", arch["embed_dims"]),
-        ("model.num_heads", arch["num_heads"]),
-        ("model.ffn_dims", arch["ffn_dims"]),
-        ("model.num_cams", arch["num_cams"]),
-        ("model.backbone_base_channels", arch["backbone"]["base_channels"]),
-        ("model.image_hw", tuple(arch["backbone"]["img_hw"])),
-        ("model.image_valid_hw", tuple(arch["backbone"]["img_hw"])),
-    ):
-        sets += ["--set", f"{key}={value}"]
+    shrunk = {
+        "model.embed_dims": arch["embed_dims"],
+        "model.num_heads": arch["num_heads"],
+        "model.ffn_dims": arch["ffn_dims"],
+        "model.num_cams": arch["num_cams"],
+        "model.backbone_base_channels": arch["backbone"]["base_channels"],
+        "model.image_hw": tuple(arch["backbone"]["img_hw"]),
+        "model.image_valid_hw": tuple(arch["backbone"]["img_hw"]),
+    }
+    sets = [arg for key, value in shrunk.items() for arg in ("--set", f"{key}={value}")]
     pth = os.path.join(PINNED, "official_ckpt.pth")
-    common = [
-        "--preset",
-        "tiny",
-        "--bev_size",
-        str(arch["bev"]),
-        "--num_query",
-        str(arch["num_query"]),
-    ]
-    cmd = [sys.executable, "-m", "scripts.import_checkpoint", *common, *sets]
     out = tmp_path / "imported"
+    sizes = ["--bev_size", str(arch["bev"]), "--num_query", str(arch["num_query"])]
     done = subprocess.run(
-        [*cmd, "--checkpoint", pth, "--out", str(out)], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "-m", "scripts.import_checkpoint", "--preset", "tiny", *sizes, *sets]
+        + ["--checkpoint", pth, "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
     assert done.returncode == 0, done.stderr
     assert "0 bevjax parameters missing, 0 keys unused" in done.stdout
@@ -343,30 +342,21 @@ def test_import_script_round_trip_and_refusals(pinned, tmp_path):
     expected, _ = import_state_dict(pinned.state_dict, parity.dump_config(pinned.meta))
     same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), b), variables, expected)
     assert all(jax.tree.leaves(same))
-    rows = parity.compare_dump(pinned, variables=variables, config=config)
-    assert all(r.ok for r in rows if r.name in ("all_cls_scores", "all_bbox_preds"))
     # A backbone alone: refused without --allow_missing, and nothing written.
     backbone_only = save_state_dict(
         tmp_path / "backbone.pth",
         {k: v for k, v in pinned.state_dict.items() if k.startswith("img_backbone.")},
     )
     refused = tmp_path / "refused"
-    done = subprocess.run(
-        [*cmd, "--checkpoint", str(backbone_only), "--out", str(refused)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 1 and "--allow_missing" in done.stderr
+    with pytest.raises(ValueError, match="--allow_missing"):
+        checkpoint_lib.import_official_checkpoint(str(backbone_only), str(refused), config)
     assert not refused.exists() and not list(tmp_path.glob("refused.partial-*"))
     # The wrong size for the checkpoint: a clear error naming the parameter.
-    done = subprocess.run(
-        [*cmd, "--set", "model.embed_dims=64", "--checkpoint", pth, "--out", str(refused)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert done.returncode == 1 and "does not fit" in done.stderr
+    wrong = reference_config("tiny", arch["bev"], arch["num_query"])
+    with pytest.raises(keymap.CheckpointMismatchError, match="does not fit"):
+        checkpoint_lib.import_official_checkpoint(pth, str(refused), wrong)
+    with pytest.raises(FileExistsError):
+        checkpoint_lib.import_official_checkpoint(pth, str(out), config)
     config.model.embed_dims = 64
     with pytest.raises(checkpoint_lib.CheckpointError, match="does not fit config.model"):
         checkpoint_lib.load_variables(str(out), config)

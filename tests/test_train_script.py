@@ -307,20 +307,25 @@ def test_a_random_resnet_is_refused_before_any_data_work(tmp_path):
     train_script.check_backbone_init(config, None)  # allowed (with a warning)
 
 
-def test_init_from_starts_from_the_given_variables(data_root, tmp_path):
-    """One step at learning rate 0 from an imported-style variables checkpoint: the
-    saved model is exactly the given variables (and not the seed's initialisation)."""
+def test_init_from_starts_from_the_given_variables(data_root, uninterrupted, tmp_path):
+    """A run with --init_from starts from the given variables (an imported-style
+    variables checkpoint), not from the seed's initialisation: an Adam step moves a
+    parameter by about the learning rate at most, so after the smoke run's steps the
+    saved model is within 1.5 x steps x lr of the given variables, which sit 0.05 from
+    the fresh ones. The config is the smoke run's own, so its compiled step is reused."""
     import jax
 
     from bevjax import predict
 
-    config = smoke_config(data_root, steps=1)
-    config.train.learning_rate = 0.0
-    given = jax.tree.map(lambda x: np.asarray(x) + 0.01, predict.init_params(config, 5))
+    config = smoke_config(data_root)
+    fresh = predict.init_params(config, jax.random.split(jax.random.key(config.seed))[0])
+    given = jax.tree.map(lambda x: np.asarray(x) + 0.05, fresh)
     source = checkpoint_lib.save_variables(str(tmp_path / "given"), given, config)
     workdir = str(tmp_path / "run")
     train_script.train_and_evaluate(config, workdir, init_from=source)
     trained, step = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
-    assert step == 1
-    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), b), trained, given)
-    assert all(jax.tree.leaves(same))
+    assert step == 6
+    moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), trained, given)
+    bound = 1.5 * config.train.steps * config.train.learning_rate
+    assert bound < 0.02 and max(jax.tree.leaves(moved)) < bound
+    del uninterrupted  # requested only so that its run has compiled (and cached) the step
