@@ -133,6 +133,7 @@ def validate_state(state: BEVState, config: ml_collections.ConfigDict, batch: in
         "scene_id": (batch,),
         "timestamp": (batch,),
         "valid": (batch,),
+        "can_bus_prev": (batch, 4),
     }
     for name, shape in expected.items():
         got = tuple(np.shape(getattr(state, name)))

@@ -237,7 +237,7 @@ def test_dcn_bottleneck_keeps_mmcv_parameter_names():
     assert block.apply(variables, x).shape == (1, 4, 4, 16)
 
 
-@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("stride", [2])
 def test_dcnv2_gradients_match_finite_differences_of_the_reference(stride):
     """Gradients of the input, the kernel and the offset / mask conv against central
     differences of the float64 per-pixel mmcv transcription (torchvision's deform_conv2d

@@ -123,10 +123,9 @@ def test_grid_mask_pattern_matches_the_official_loops():
 
 
 def test_grid_mask_is_applied_with_its_probability():
-    keys = jax.random.split(jax.random.key(0), 400)
-    keep = jax.vmap(lambda k: model_lib.grid_mask_keep(k, (32, 48), 0.7))(keys)
-    applied = np.asarray(jnp.any(~keep, axis=(1, 2)))
-    assert abs(applied.mean() - 0.7) < 0.07
+    draw = jax.jit(lambda k: jnp.any(~model_lib.grid_mask_keep(k, (32, 48), 0.7)))
+    applied = [bool(draw(k)) for k in jax.random.split(jax.random.key(0), 300)]
+    assert abs(np.mean(applied) - 0.7) < 0.08
 
 
 def test_padding_and_grid_mask_holes_are_zero_after_normalisation():

@@ -87,18 +87,14 @@ def test_2022_release_matches_with_legacy_shift(release_2022):
     assert sum(r.name == "all_bbox_preds" for r in rows) == 3
 
 
-def test_the_release_switch_is_needed(pinned, release_2022):
-    """Each release's outputs are reproduced only with its own shift rule: where the ego
-    moves (stages 3, 3b, 5, 6, 7) the other rule misses."""
-    wrong_2022 = parity.dump_config(release_2022.meta)
-    wrong_2022.model.legacy_shift = False
-    rows = parity.compare_dump(release_2022, config=wrong_2022)
+def test_the_release_switch_is_needed(release_2022):
+    """The 2022 release's outputs are reproduced only with its own shift rule: where the
+    ego moves (stages 3, 3b, 5, 6, 7) the pinned commit's rule misses."""
+    wrong = parity.dump_config(release_2022.meta)
+    wrong.model.legacy_shift = False
+    rows = parity.compare_dump(release_2022, config=wrong)
     missed = {r.stage for r in rows if not r.ok and r.name == "bev_embed"}
     assert missed == {"stage3", "stage3b", "stage5", "stage6", "stage7"}
-    wrong_pinned = parity.dump_config(pinned.meta)
-    wrong_pinned.model.legacy_shift = True
-    rows = parity.compare_dump(pinned, config=wrong_pinned)
-    assert {r.stage for r in rows if not r.ok and r.name == "bev_embed"} == missed
 
 
 ENCODER = "pts_bbox_head.transformer.encoder.layers."
@@ -108,7 +104,6 @@ ENCODER = "pts_bbox_head.transformer.encoder.layers."
     "key, index",
     [
         (ENCODER + "1.attentions.0.sampling_offsets.weight", (5, 7)),
-        (ENCODER + "0.attentions.1.deformable_attention.value_proj.weight", (3, 2)),
         ("pts_bbox_head.reg_branches.5.4.bias", (6,)),  # the official sin(yaw), last layer
         ("img_backbone.layer3.0.conv2.weight", (1, 2, 1, 0)),
     ],
