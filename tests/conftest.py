@@ -42,3 +42,16 @@ def num_fake_devices() -> int:
     n = jax.device_count()
     assert n >= 8, f"tests expect 8 fake CPU devices, found {n}"
     return n
+
+
+@pytest.fixture(scope="session")
+def small_synthetic_dataset(tmp_path_factory) -> str:
+    """Two synthetic scenes of three keyframes (scale 0.1), in nuScenes tables and MCAP,
+    generated once per session for the data-format tests."""
+    from bevjax.data import synthetic
+
+    root = str(tmp_path_factory.mktemp("small_synthetic"))
+    synthetic.generate_synthetic(
+        root, num_scenes=2, samples_per_scene=3, scale=0.1, seed=4, workers=1
+    )
+    return root

@@ -18,12 +18,8 @@ VERSION = synthetic.SYNTHETIC_VERSION
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = str(tmp_path_factory.mktemp("synthetic"))
-    synthetic.generate_synthetic(
-        root, num_scenes=2, samples_per_scene=3, scale=0.1, seed=4, workers=1
-    )
-    return root
+def dataset(small_synthetic_dataset):
+    return small_synthetic_dataset
 
 
 def _assert_same_frames(a: dict, b: dict, what: str) -> None:

@@ -20,13 +20,8 @@ VERSION = synthetic.SYNTHETIC_VERSION
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """Two scenes of three keyframes, in nuScenes tables and MCAP."""
-    root = str(tmp_path_factory.mktemp("reference"))
-    synthetic.generate_synthetic(
-        root, num_scenes=2, samples_per_scene=3, scale=0.1, seed=4, workers=1
-    )
-    return root
+def dataset(small_synthetic_dataset):
+    return small_synthetic_dataset
 
 
 def _lidar_ego_poses(root: str) -> dict[str, dict]:
