@@ -28,7 +28,7 @@ format: $(STAMP)
 	$(PY) -m ruff check --fix bevjax experiments scripts tests
 
 bench: $(STAMP)
-	$(PY) -m experiments.bench --mode=ops
+	$(PY) -m experiments.benchmarks.ops
 
 clean:
 	rm -rf $(VENV) .jax_cache .pytest_cache

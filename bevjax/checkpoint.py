@@ -1,27 +1,29 @@
-"""Model-variables checkpoints: what `scripts/import_checkpoint.py` writes and what
-`experiments.evaluate --checkpoint`, `experiments.train --init_from`, the demo and
-`scripts/predict_mcap.py` read (with `make_predict_fn` for inference).
+"""Checkpoints: the orbax training checkpoints of a run, and model-variables checkpoints.
 
-Two kinds of directory hold model variables ({'params', 'batch_stats'}):
-- a *variables checkpoint* (`save_variables`): `bevjax_variables.json` (format, the config
-  the variables belong to, free metadata such as an import report) and `variables/` (an
-  orbax PyTree checkpoint), written into a temporary directory and renamed when complete,
-  so a killed save never leaves a directory that looks complete;
-- a *training checkpoint* directory (`bevjax.train.Checkpointer`, WORKDIR/checkpoints):
-  the model variables of its latest (or a chosen) step are read out of the TrainState.
+- *Training checkpoints* (`Checkpointer`, WORKDIR/checkpoints): the whole `TrainState`
+  and the data iterator state of a step, saved asynchronously and atomically; the loop
+  (`bevjax.loop`) resumes from the latest complete one.
+- *Variables checkpoints* (`save_variables`): what `scripts/import_checkpoint.py`
+  writes: `bevjax_variables.json` (format, the config the variables belong to, free
+  metadata such as an import report) and `variables/` (an orbax PyTree checkpoint),
+  written into a temporary directory and renamed when complete, so a killed save never
+  leaves a directory that looks complete.
 
-`load_variables(path, config)` takes either and restores into the shapes of
-`config.model` (a clear error names the first parameter that does not fit).
+`load_variables(path, config)` reads the model variables ({'params', 'batch_stats'}) out
+of either kind and restores them into the shapes of `config.model` (a clear error names
+the first parameter that does not fit): `experiments.evaluate --checkpoint`,
+`experiments.train --init_from`, the demo and `scripts/predict_mcap.py` use it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import shutil
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
@@ -145,8 +147,11 @@ def read_manifest(path: str) -> dict[str, Any]:
 
 
 def load_config(path: str) -> ml_collections.ConfigDict:
-    """The config stored with a variables checkpoint (the one it was made for)."""
-    return ml_collections.ConfigDict(read_manifest(path)["config"])
+    """The config stored with a variables checkpoint (the one it was made for), with the
+    keys a newer bevjax added filled in from its preset's defaults (`config.complete`)."""
+    from bevjax import config as config_lib
+
+    return config_lib.complete(ml_collections.ConfigDict(read_manifest(path)["config"]))
 
 
 def _warn_if_model_differs(path: str, stored: Mapping[str, Any], config) -> None:
@@ -197,20 +202,118 @@ def load_variables(
     return _load_training_variables(path, config, step)
 
 
+# ------------------------------------------------------------ training checkpoints
+def _data_state_to_json(data_state: Any) -> dict[str, Any]:
+    """A grain iterator state (dict, bytes or str) as a JSON-serialisable dict."""
+    if data_state is None:
+        return {"kind": "none"}
+    if isinstance(data_state, bytes):
+        return {"kind": "bytes", "value": data_state.decode("utf-8")}
+    if isinstance(data_state, str):
+        return {"kind": "str", "value": data_state}
+    return {"kind": "json", "value": json.loads(json.dumps(data_state))}
+
+
+def _data_state_from_json(stored: Mapping[str, Any]) -> Any:
+    kind = stored.get("kind")
+    if kind == "none":
+        return None
+    if kind == "bytes":
+        return stored["value"].encode("utf-8")
+    if kind in ("str", "json"):
+        return stored["value"]
+    raise ValueError(f"checkpoint data state: unknown kind {kind!r}")
+
+
+@dataclasses.dataclass
+class Checkpointer:
+    """orbax `CheckpointManager`: asynchronous, atomic (written to a temporary directory
+    and renamed when complete, so an interrupted save is never listed), keeping the last
+    `keep` steps. Each checkpoint holds the `TrainState` and the data iterator state."""
+
+    directory: str
+    keep: int = 3
+    async_save: bool = True
+
+    def __post_init__(self):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.directory = os.path.abspath(self.directory)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=self.keep,
+            create=True,
+            enable_async_checkpointing=self.async_save,
+            # Leftovers of a save killed half-way are removed, never read.
+            cleanup_tmp_directories=True,
+        )
+        self.manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self.manager.all_steps())
+
+    def save(self, step: int, state: Any, data_state: Any = None) -> bool:
+        """Start saving `state` (one copy, not the pmap stack) at `step`."""
+        ocp = self._ocp
+        return self.manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state),
+                data=ocp.args.JsonSave(_data_state_to_json(data_state)),
+            ),
+            force=True,
+        )
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, Any]:
+        """(state, data_state) of `step` (default: the latest complete one).
+
+        abstract_state: `jax.eval_shape` of the state, leaves `jax.ShapeDtypeStruct` with
+        the shardings to restore into (see `abstract_train_state`).
+        """
+        ocp = self._ocp
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
+        restored = self.manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract_state),
+                data=ocp.args.JsonRestore(),
+            ),
+        )
+        return restored["state"], _data_state_from_json(restored["data"])
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def abstract_train_state(make_state: Callable[[], Any], sharding: jax.sharding.Sharding) -> Any:
+    """`jax.eval_shape` of `make_state` with every leaf given `sharding` (no allocation)."""
+    shapes = jax.eval_shape(make_state)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+
+
 def _load_training_variables(
     checkpoint_dir: str, config: ml_collections.ConfigDict, step: int | None
 ) -> tuple[dict[str, Any], int]:
     from bevjax import train as train_lib
 
     _, make_state = train_lib.optimizer_and_state_fn(config)
-    checkpointer = train_lib.Checkpointer(checkpoint_dir, keep=1000)
+    checkpointer = Checkpointer(checkpoint_dir, keep=1000)
     try:
         if checkpointer.latest_step() is None:
             raise CheckpointError(
                 f"{checkpoint_dir}: neither a variables checkpoint ({MANIFEST}) nor a training "
                 "checkpoint directory with a complete step"
             )
-        abstract = train_lib.abstract_train_state(
+        abstract = abstract_train_state(
             make_state, jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         )
         state, _ = checkpointer.restore(abstract, step)

@@ -13,6 +13,8 @@ from typing import Any
 
 import ml_collections
 
+from bevjax import constants
+
 PRESETS = ("nano", "tiny", "small", "base")
 
 
@@ -67,8 +69,8 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.sca_points = 8
     m.decoder_points = 4
     m.num_pillar_heights = 4
-    m.pc_range = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)  # = geometry.PC_RANGE
-    m.post_center_range = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # = POST_CENTER_RANGE
+    m.pc_range = constants.PC_RANGE
+    m.post_center_range = constants.POST_CENTER_RANGE
     m.max_detections = 300
     m.dropout = 0.1
     # Auxiliary BEV centre-heatmap head (CenterPoint-style, not in the paper): dense
@@ -77,7 +79,7 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # ... with a velocity branch (L1 at each GT centre cell): the BEV must carry motion.
     m.heatmap_velocity = False
     # Map segmentation head (SPEC 4; paper Table 5): a mask decoder with one query per
-    # class of bevjax.eval.segmentation.SEG_CLASSES, trained where the data has BEV masks
+    # class of bevjax.constants.SEG_CLASSES, trained where the data has BEV masks
     # (the synthetic world; nuScenes map rasters are not read yet).
     m.seg_head = False
     m.seg_classes = 5
@@ -141,7 +143,6 @@ def _data_config(preset: str) -> ml_collections.ConfigDict:
     d.random_scale = (1.0, 1.0)  # extra random rescale of the whole clip (then crop/pad)
     d.flip_prob = 0.0  # horizontal flip of the whole rig, per clip (the reference: none)
     d.photometric = preset != "nano"  # PhotoMetricDistortion on every frame (reference)
-    d.clip_length = 0  # 0: config.train.clip_length
     # 'bevjax': T - 1 history frames drawn from the previous `clip_window` keyframes of the
     # scene; 'reference': the official rule, T - 1 of the previous T dataset indices
     # (frames of another scene reset the history).
@@ -222,8 +223,9 @@ def _parallel_config(preset: str) -> ml_collections.ConfigDict:
 
 # ----------------------------------------------------------------- eval section
 def _eval_config(preset: str) -> ml_collections.ConfigDict:
-    """Evaluation: nuScenes detection (detection_cvpr_2019, SPEC 6), BEV IoU, visibility
-    recall, extrinsics noise. `bevjax.eval.detection.DetectionConfig(**detection)`."""
+    """Evaluation over a split (`bevjax.evaluate`): the nuScenes detection config
+    (detection_cvpr_2019, SPEC 6; `bevjax.eval.detection.DetectionConfig(**detection)`)
+    and the BEV IoU threshold."""
     del preset  # the metrics do not depend on the model size
     e = ml_collections.ConfigDict()
     e.detection = ml_collections.ConfigDict(
@@ -237,11 +239,6 @@ def _eval_config(preset: str) -> ml_collections.ConfigDict:
         }
     )
     e.segmentation_threshold = 0.5  # BEV IoU: a cell is positive at probability >= this
-    e.visibility_dist_th = 2.0  # m, recall by visibility bin
-    e.visibility_max_predictions = 300
-    e.noise_level = 0  # camera-extrinsics noise level i (paper appendix); 0: none
-    e.noise_seed = 0
-    e.waymo_iou_thresholds = (0.5, 0.7)
     return e
 
 
@@ -256,6 +253,27 @@ def get_config(preset: str = "nano") -> ml_collections.ConfigDict:
     config.train = _train_config(preset)
     config.parallel = _parallel_config(preset)
     config.eval = _eval_config(preset)
+    return config
+
+
+def complete(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """`config` (e.g. stored with an older checkpoint) with every key it lacks taken from
+    `get_config(config.model.preset)` (nano when it names none), in place and returned:
+    the defaults live in this file only, readers index keys directly."""
+    preset = config.get("model", {}).get("preset", "nano")
+    defaults = get_config(preset if preset in PRESETS else "nano")
+
+    def fill(node: ml_collections.ConfigDict, default: ml_collections.ConfigDict) -> None:
+        for key, value in default.items():
+            if key not in node:
+                node[key] = value
+            elif isinstance(value, ml_collections.ConfigDict) and isinstance(
+                node[key], ml_collections.ConfigDict
+            ):
+                fill(node[key], value)
+
+    with config.unlocked():
+        fill(config, defaults)
     return config
 
 
@@ -290,3 +308,304 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Mapping[str, A
         if isinstance(node[leaf], tuple) and isinstance(value, list):
             value = tuple(value)
         node[leaf] = value
+
+
+# ------------------------------------------------------------------ validation
+HISTORY_ALIGNMENTS = ("exact", "reference")
+CAN_BUS_MODES = ("relative", "reference")
+DTYPES = ("float32", "bfloat16")
+SCA_MODES = ("local", "points", "global")
+OFFSETS_FROM = ("query_and_history", "query")
+
+
+def _one_of(name: str, value: Any, choices: Sequence[Any]) -> None:
+    if value not in choices:
+        raise ValueError(f"config.{name} must be one of {tuple(choices)}, got {value!r}")
+
+
+def validate_model(m: ml_collections.ConfigDict) -> None:
+    """The switches of `config.model` that build_model and the frame step read."""
+    _one_of("model.dtype", m.dtype, DTYPES)
+    _one_of("model.sca", m.sca, SCA_MODES)
+    _one_of("model.offsets_from", m.offsets_from, OFFSETS_FROM)
+    _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
+    _one_of("model.can_bus_mode", m.can_bus_mode, CAN_BUS_MODES)
+    if m.embed_dims % m.num_heads:
+        raise ValueError(
+            f"config.model.embed_dims ({m.embed_dims}) must be divisible by num_heads "
+            f"({m.num_heads})"
+        )
+    if m.history_alignment == "reference" and m.can_bus_mode != "reference":
+        raise ValueError(
+            "config.model.history_alignment='reference' reads the official can_bus (world "
+            "translation delta, absolute yaw, yaw delta in degrees): set "
+            "config.model.can_bus_mode='reference' too"
+        )
+
+
+def validate(config: ml_collections.ConfigDict) -> None:
+    """Check a whole configuration once, before any work: the model switches, and that
+    the data feeds what the model expects. A ValueError names the fields."""
+    validate_model(config.model)
+    m, d = config.model, config.data
+    data_hw, model_hw = tuple(d.image_hw), tuple(m.image_hw)
+    if data_hw != model_hw:
+        raise ValueError(
+            f"config.data.image_hw={data_hw} (what the loader produces) differs from "
+            f"config.model.image_hw={model_hw} (what the model expects)"
+        )
+    valid_hw = tuple(m.image_valid_hw)
+    if d.resize_hw and valid_hw and tuple(d.resize_hw) != valid_hw:
+        raise ValueError(
+            f"config.model.image_valid_hw={valid_hw} (the image inside the padding, zeroed "
+            f"outside after normalisation) differs from config.data.resize_hw="
+            f"{tuple(d.resize_hw)} (what the loader resizes to before padding)"
+        )
+    if int(config.train.clip_length) < 1:
+        raise ValueError(f"config.train.clip_length must be >= 1, got {config.train.clip_length}")
+
+
+# ---------------------------------------------------------- experiment presets
+def parse_arg(
+    arg: str,
+    choices: Sequence[str],
+    *,
+    what: str,
+    kind: str = "preset",
+    options: Sequence[str] = (),
+    keyed: Sequence[str] = (),
+) -> tuple[str, set[str], dict[str, str]]:
+    """A config file's argument `NAME[,OPTION...][,KEY=VALUE...]` -> (name, options,
+    {key: value}), with errors that name the file (`what`) and what it accepts. The one
+    parser of every config file's argument (`FILE.py:ARG`)."""
+    name, *parts = arg.split(",")
+    if name not in choices:
+        raise ValueError(f"{what}: unknown {kind} {name!r} (one of: {', '.join(choices)})")
+    flags, values = set(), {}
+    for part in parts:
+        key, sep, value = part.partition("=")
+        if sep and key in keyed:
+            values[key] = value
+        elif not sep and part in options:
+            flags.add(part)
+        else:
+            accepted = [*options, *(f"{k}=..." for k in keyed)]
+            raise ValueError(f"{what}: unknown option {part!r} in {arg!r} (options: {accepted})")
+    return name, flags, values
+
+
+# Image size the synthetic world is rendered at: 1600x900 x 0.14 = 224x126, padded to the
+# nano model's 224x128 input (no resize on the host).
+SYNTHETIC_NANO_SCALE = 0.14
+SYNTHETIC_PRESETS = ("nano", "nano_static", "smoke")
+
+
+def synthetic_config(
+    preset: str = "nano", steps: int | None = None, root: str | None = None
+) -> ml_collections.ConfigDict:
+    """BEVFormer nano on the synthetic world (experiments/configs/synthetic.py): 'nano'
+    (temporal, with the map segmentation head: the demo's model), 'nano_static' (no
+    history, single frames) or 'smoke' (a shrunk model on a tiny world, for tests)."""
+    _one_of("synthetic preset", preset, SYNTHETIC_PRESETS)
+    config = get_config("nano")
+    config.seed = 0
+
+    # -- data: the synthetic world, rendered at the model's input size
+    d = config.data
+    d.source = "synthetic"
+    d.bev_frame = "ego"
+    d.synthetic.num_scenes = 10
+    d.synthetic.samples_per_scene = 30
+    d.synthetic.scale = SYNTHETIC_NANO_SCALE
+    d.synthetic.seed = 0
+    d.synthetic.formats = ("nuscenes", "mcap")  # MCAP too: the demo's detections MCAP
+    d.resize_hw = None
+    d.image_hw = config.model.image_hw
+    d.num_workers = 0
+    d.root = "data/synthetic_nano"
+
+    # -- model: nano with 100 object queries (a synthetic frame has ~20 GT boxes)
+    m = config.model
+    m.temporal = preset != "nano_static"
+    m.num_queries = 100
+    m.max_detections = 100
+    # What makes nano learn in minutes on a CPU (measured, static nano, 800 steps; see
+    # the README): features at stride 8 instead of 16 (16x28 per camera: depth along a
+    # camera ray is read from where a pillar's anchors land, which needs rows), the dense
+    # auxiliary BEV centre heatmap (every cell supervised from step one), and SCA offsets
+    # initialised at a quarter of the reference ring (on a 16x28 map the reference's
+    # up-to-8-pixel ring spreads one query's samples over much of the image).
+    m.cnn_strides = (2, 2, 2, 1)
+    m.heatmap_head = True
+    m.sca_offset_init_scale = 0.25
+    # Detection and map segmentation trained jointly (paper Table 4; the world has BEV
+    # masks). Temporal nano, 1200 steps, one run each: NDS 0.077 / mAP 0.035 with the
+    # head against 0.066 / 0.021 without.
+    m.seg_head = True
+
+    # -- train: short CPU runs want a short warm-up and a higher rate than the paper's;
+    # nano's small CNN starts from scratch (no ImageNet weights), so its backbone
+    # trains at the full rate instead of the reference's x0.1.
+    t = config.train
+    t.batch_size = 1
+    # One history frame: enough for velocity, cheaper than 3; the static model has none.
+    t.clip_length = 1 if preset == "nano_static" else 2
+    # The history frame is the previous keyframe (0.5 s), as at evaluation. SPEC 5 draws it
+    # from the previous 4, which with one history frame makes the time gap 0.5-2 s at
+    # random: the displacement the model sees no longer fixes the velocity (car AVE 5.2 vs
+    # 3.4 m/s with window 1, temporal nano at 800 steps, one run each).
+    d.clip_window = 1
+    t.steps = 1000
+    t.learning_rate = 1e-3
+    t.backbone_lr_multiplier = 1.0
+    t.warmup_steps = 50
+    t.checkpoint_every = 200
+    t.log_every = 10
+    t.eval_every = 0
+    config.parallel.mode = "jit"
+    config.parallel.num_devices = 1
+
+    if preset == "smoke":
+        _shrink_for_smoke(config)
+        d.root = "data/synthetic_smoke"
+    if steps is not None:
+        t.steps = int(steps)
+    if root is not None:
+        d.root = root
+    return config
+
+
+def _shrink_for_smoke(config: ml_collections.ConfigDict) -> None:
+    m = config.model
+    m.image_hw = (64, 96)
+    m.cnn_widths = (8, 8, 16, 16)
+    m.embed_dims, m.num_heads, m.ffn_dims = 16, 2, 32
+    m.bev_hw = (8, 8)
+    m.num_encoder_layers, m.num_decoder_layers = 1, 1
+    m.num_queries = 40
+    m.max_detections = 40
+    m.sca_capacity = 0
+    m.seg_head, m.seg_layers = True, 1  # the map segmentation path runs in CI too
+    d = config.data
+    d.synthetic.num_scenes, d.synthetic.samples_per_scene = 3, 5
+    d.synthetic.scale = 0.06  # 96x54 images, padded to 96x64
+    d.image_hw = m.image_hw
+    d.max_gt = 32
+    t = config.train
+    t.steps, t.warmup_steps = 6, 2
+    t.checkpoint_every, t.log_every = 2, 1
+    t.clip_length = 2
+
+
+NUSCENES_TRAIN_SAMPLES = 28130  # nuScenes v1.0-trainval train split keyframes
+NUSCENES_EPOCHS = 24
+NUSCENES_OPTIONS = ("static", "mini", "local", "reference", "legacy_shift")
+
+
+def nuscenes_config(preset: str = "tiny", options: Sequence[str] = ()) -> ml_collections.ConfigDict:
+    """BEVFormer tiny / small / base on nuScenes, the reference schedule
+    (experiments/configs/bevformer.py). Options: 'static' (BEVFormer-S), 'mini'
+    (v1.0-mini), 'local' (a few steps on one device), 'reference' (every official-
+    compatibility switch, `apply_reference_switches`), 'legacy_shift' (with 'reference':
+    the 2022 release)."""
+    _one_of("nuScenes preset", preset, ("tiny", "small", "base"))
+    unknown = set(options) - set(NUSCENES_OPTIONS)
+    if unknown:
+        raise ValueError(f"nuScenes config: unknown options {sorted(unknown)}")
+    if "legacy_shift" in options and "reference" not in options:
+        raise ValueError("nuScenes config: legacy_shift is an option of reference")
+    config = get_config(preset)
+    config.seed = 0
+    if "reference" in options:
+        apply_reference_switches(config, legacy_shift="legacy_shift" in options)
+
+    d = config.data
+    d.source = "nuscenes"
+    d.root = ""  # set --config.data.root=/path/to/nuscenes
+    d.version = "v1.0-mini" if "mini" in options else "v1.0-trainval"
+    d.bev_frame = "lidar"  # the reference frame (needed to import reference checkpoints)
+
+    config.model.temporal = "static" not in options
+
+    t = config.train
+    t.batch_size = 8
+    t.steps = NUSCENES_EPOCHS * NUSCENES_TRAIN_SAMPLES // t.batch_size
+    t.learning_rate = 2e-4
+    t.warmup_steps = 500
+    t.checkpoint_every = 2000
+    t.keep_checkpoints = 3
+    t.log_every = 50
+    t.eval_every = NUSCENES_TRAIN_SAMPLES // t.batch_size * 4  # every 4 epochs
+    config.parallel.mode = "jit"
+    config.parallel.num_devices = 0  # all devices
+
+    if "local" in options:
+        t.batch_size = 1
+        t.steps, t.warmup_steps = 10, 2
+        t.checkpoint_every, t.log_every, t.eval_every = 5, 1, 0
+        config.parallel.num_devices = 1
+    return config
+
+
+def apply_reference_switches(
+    config: ml_collections.ConfigDict, legacy_shift: bool = False
+) -> ml_collections.ConfigDict:
+    """Turn every reference-compatibility switch of `config` on (in place; returned):
+    what official checkpoints need (`bevjax.convert.reference_config`)."""
+    m, d = config.model, config.data
+    m.history_alignment = "reference"
+    m.can_bus_mode = "reference"
+    m.rotate_center = (100.0, 100.0)
+    m.legacy_shift = bool(legacy_shift)
+    m.align_history = True
+    m.temporal = True
+    m.sca = "local"
+    m.sca_capacity = 0
+    m.offsets_from = "query_and_history"
+    m.heatmap_head = False
+    m.heatmap_velocity = False
+    m.seg_head = False
+    m.dropout = 0.1
+    d.bev_frame = "lidar"
+    d.clip_sampling = "reference"
+    d.flip_prob = 0.0
+    return config
+
+
+# ------------------------------------------------------------------ paper tables
+TABLE_PRESETS = ("tiny", "small", "base")
+TABLE_WORLDS = ("synthetic", "smoke")
+TABLE_OPTIONS = (*TABLE_PRESETS, *TABLE_WORLDS, "mini")
+
+
+def table_row_config(
+    arg: str, rows: Sequence[str], table: str
+) -> tuple[str, set[str], ml_collections.ConfigDict]:
+    """A paper-table file's argument `ROW[,OPTION...]` -> (row, options, the experiment
+    before the row's change, `table_base_config(options)`)."""
+    row, options, _ = parse_arg(arg, rows, what=table, kind="row", options=TABLE_OPTIONS)
+    return row, options, table_base_config(options)
+
+
+def table_base_config(options: Sequence[str] = ()) -> ml_collections.ConfigDict:
+    """The experiment a paper-table row modifies: BEVFormer on nuScenes (base unless one
+    of `TABLE_PRESETS` is named; `mini` for v1.0-mini), or nano / smoke on the synthetic
+    world (`synthetic` / `smoke`: the table's rows at CPU size, or for tests)."""
+    if "smoke" in options:
+        return synthetic_config("smoke")
+    if "synthetic" in options:
+        return synthetic_config("nano")
+    presets = [o for o in TABLE_PRESETS if o in options] or ["base"]
+    if len(presets) > 1:
+        raise ValueError(f"name one preset of {TABLE_PRESETS}, got {presets}")
+    return nuscenes_config(presets[0], ["mini"] if "mini" in options else [])
+
+
+def set_frames(config: ml_collections.ConfigDict, frames: int, window: int | None = None) -> None:
+    """Clips of `frames` frames whose history is drawn from the previous `window`
+    keyframes (default `frames`: SPEC 5 draws 3 of the previous 4 for 4 frames); one
+    frame is the static model (nothing to attend to in time)."""
+    config.train.clip_length = frames
+    config.data.clip_window = frames if window is None else window
+    if frames == 1:
+        config.model.temporal = False

@@ -1,7 +1,5 @@
 """Geometry of bevjax: BEV grid, camera projection, camera models, ego-motion warp, box code.
 
-Two kinds of functions live here.
-
 Device functions (jax.numpy, jittable, vmappable). They compute in at least float32,
 whatever the input dtype (bfloat16 inputs give float32 outputs; float64 inputs stay
 float64 only when x64 is enabled):
@@ -13,9 +11,10 @@ float64 only when x64 is enabled):
 - `align_history`: resample the previous BEV map onto the current grid (exact SE(3));
 - `encode_boxes` / `decode_boxes`: the 10-value box code of SPEC 3.
 
-Host functions (numpy float64, no JAX needed at call time), for data, eval and the
-synthetic world: quaternions (wxyz, nuScenes convention), rigid transforms, the
-`lidar2img` matrix from a calibration, and a nuScenes-like camera rig (SPEC 7).
+The host geometry (numpy float64, no JAX) for data, eval and the synthetic world
+(quaternions, rigid transforms, relative motion, `lidar2img` from a calibration, the
+nuScenes-like rig, box corners) lives in `bevjax.poses`; the ranges (`PC_RANGE`,
+`POST_CENTER_RANGE`) in `bevjax.constants`.
 
 Frames: the BEV frame is whatever the data provides (ego or reference LiDAR), with x, y
 on the ground plane and z up. Camera frames are OpenCV's: x right, y down, z forward.
@@ -31,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
-POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+from bevjax import poses
+from bevjax.constants import PC_RANGE
 
 # Reference-code constant: a point counts as in front of a camera when depth > EPS, and
 # the perspective division uses max(depth, EPS).
@@ -51,8 +50,13 @@ _MODEL_ALIASES = {"": "pinhole", "none": "pinhole", "equidistant": "kannala_bran
 
 # ------------------------------------------------------------------------ helpers
 def _compute_dtype(*arrays: jax.Array) -> jnp.dtype:
-    """float32 for low-precision or float32 inputs, float64 when x64 and an input is f64."""
-    return jnp.result_type(jnp.float32, *[jnp.asarray(a).dtype for a in arrays])
+    """float32 for low-precision or float32 inputs, float64 when x64 and an input is f64.
+
+    Decided here rather than by `jnp.result_type`, which refuses bfloat16 with float32
+    under strict dtype promotion.
+    """
+    wide = any(jnp.asarray(a).dtype == jnp.float64 for a in arrays)
+    return jnp.dtype(jnp.float64 if wide and jax.config.jax_enable_x64 else jnp.float32)
 
 
 def _check_shape(name: str, array: jax.Array, expected: Sequence[int | None]) -> None:
@@ -204,9 +208,6 @@ def canonical_camera_model(model: str) -> str:
     return name
 
 
-_canonical_model = canonical_camera_model  # older private spelling, kept for callers
-
-
 def _coefficients(D: jax.Array, model: str, dtype: jnp.dtype) -> jax.Array:
     """D `[k]` -> the model's full coefficient vector (missing trailing ones are zero)."""
     size = DISTORTION_MODELS[model]
@@ -269,7 +270,7 @@ def distort(xy_norm: jax.Array, D: jax.Array, model: str) -> jax.Array:
       (z > 0); `project_camera` handles angles beyond 90 degrees from the 3D point.
     """
     _check_last_dim("xy_norm", xy_norm, 2)
-    model = _canonical_model(model)
+    model = canonical_camera_model(model)
     dtype = _compute_dtype(xy_norm, D)
     xy = jnp.asarray(xy_norm, dtype)
     coeffs = _coefficients(D, model, dtype)
@@ -329,7 +330,7 @@ def project_camera(
     """
     _check_last_dim("points_cam", points_cam, 3)
     _check_shape("K", K, (3, 3))
-    model = _canonical_model(model)
+    model = canonical_camera_model(model)
     dtype = _compute_dtype(points_cam, K, D)
     points = jnp.asarray(points_cam, dtype)
     K = jnp.asarray(K, dtype)
@@ -425,7 +426,7 @@ def unproject_pixels(pixels: jax.Array, K: jax.Array, D: jax.Array, model: str) 
     """
     _check_last_dim("pixels", pixels, 2)
     _check_shape("K", K, (3, 3))
-    model = _canonical_model(model)
+    model = canonical_camera_model(model)
     dtype = _compute_dtype(pixels, K, D)
     pixels = jnp.asarray(pixels, dtype)
     K = jnp.asarray(K, dtype)
@@ -454,23 +455,6 @@ def unproject_pixels(pixels: jax.Array, K: jax.Array, D: jax.Array, model: str) 
 
 
 # --------------------------------------------------------------- history warping
-def _relative_planar_motion(
-    prev_bev2global: jax.Array, cur_bev2global: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """(R_rel - I, t_rel) of inv(prev) @ cur, arranged so large world terms cancel.
-
-    World translations reach kilometres, where float32 resolves ~0.1 mm; subtracting the
-    translations first and writing R_rel - I = R_prev^T (R_cur - R_prev) keeps the error
-    at the size of the motion, and makes identical poses give exactly (0, 0).
-    Both poses are assumed rigid (R^T = R^-1).
-    """
-    r_prev, t_prev = prev_bev2global[:3, :3], prev_bev2global[:3, 3]
-    r_cur, t_cur = cur_bev2global[:3, :3], cur_bev2global[:3, 3]
-    rotation_minus_identity = r_prev.T @ (r_cur - r_prev)
-    translation = r_prev.T @ (t_cur - t_prev)
-    return rotation_minus_identity, translation
-
-
 def align_history(
     prev_bev: jax.Array,
     prev_bev2global: jax.Array,
@@ -508,12 +492,12 @@ def align_history(
     x_min, y_min, _, x_max, y_max, _ = _check_range(pc_range)
 
     dtype = _compute_dtype(prev_bev2global, cur_bev2global)
-    rotation_minus_identity, translation = _relative_planar_motion(
-        jnp.asarray(prev_bev2global, dtype), jnp.asarray(cur_bev2global, dtype)
+    motion = poses.relative_motion(
+        jnp.asarray(prev_bev2global, dtype), jnp.asarray(cur_bev2global, dtype), xp=jnp
     )
     centres = bev_cell_centres(bev_h, bev_w, pc_range).astype(dtype)  # [H*W, 2], z = 0
     # q.xy - p.xy for z = 0 uses only the first two columns of the rotation.
-    displacement = centres @ rotation_minus_identity[:2, :2].T + translation[None, :2]
+    displacement = centres @ motion.rotation_minus_identity[:2, :2].T + motion.translation[None, :2]
     extent = jnp.asarray([x_max - x_min, y_max - y_min], dtype)
     # Written as reference point + normalised displacement, identity motion samples the
     # exact cell centres.
@@ -622,192 +606,3 @@ def decode_boxes(code: jax.Array) -> jax.Array:
     yaw = jnp.arctan2(sin_yaw, cos_yaw)
     boxes = [x, y, z, jnp.exp(log_w), jnp.exp(log_l), jnp.exp(log_h), yaw, vx, vy]
     return jnp.stack(boxes, axis=-1)
-
-
-# ------------------------------------------------------------ host pose helpers
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices from quaternions: `[..., 4]` (w, x, y, z) -> `[..., 3, 3]` (float64).
-
-    The quaternion is normalised first (nuScenes / pyquaternion convention: it rotates
-    vectors from the child frame into the parent frame).
-    """
-    q = np.asarray(q, np.float64)
-    _check_last_dim("q", q, 4)
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(norm == 0):
-        raise ValueError("q must be non-zero quaternions (w, x, y, z)")
-    w, x, y, z = np.moveaxis(q / norm, -1, 0)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
-
-
-def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """Quaternions from rotation matrices: `[..., 3, 3]` -> `[..., 4]` (w, x, y, z), w >= 0.
-
-    Shepperd's method: build the quaternion from the largest of w, x, y, z so the
-    division is always by a number of at least 1/2.
-    """
-    R = np.asarray(R, np.float64)
-    if R.shape[-2:] != (3, 3):
-        raise ValueError(f"R must have shape [..., 3, 3], got {list(R.shape)}")
-    r = {(i, j): R[..., i, j] for i in range(3) for j in range(3)}
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    # 4 q_k^2 for k = w, x, y, z: 1 + trace, then 1 + 2 R_ii - trace.
-    big = np.stack([1 + trace] + [1 + 2 * r[i, i] - trace for i in range(3)], axis=-1)
-    s = 2 * np.sqrt(np.maximum(big, 1e-12))  # 4 q_k for each case k
-    # 4 q_k q_m for all pairs (k, m); case k then divides by 4 q_k.
-    products = {
-        ("w", "x"): r[2, 1] - r[1, 2],
-        ("w", "y"): r[0, 2] - r[2, 0],
-        ("w", "z"): r[1, 0] - r[0, 1],
-        ("x", "y"): r[0, 1] + r[1, 0],
-        ("x", "z"): r[0, 2] + r[2, 0],
-        ("y", "z"): r[1, 2] + r[2, 1],
-    }
-    names = ("w", "x", "y", "z")
-    cases = []
-    for k, name_k in enumerate(names):
-        components = []
-        for name_m in names:
-            if name_m == name_k:
-                components.append(s[..., k] / 4)
-            else:
-                pair = tuple(sorted((name_k, name_m), key=names.index))
-                components.append(products[pair] / s[..., k])
-        cases.append(np.stack(components, axis=-1))
-    candidates = np.stack(cases, axis=-2)  # [..., case, 4]
-    choice = np.argmax(big, axis=-1)
-    q = np.take_along_axis(candidates, choice[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0, -q, q)
-
-
-def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Rigid transforms `[..., 4, 4]` from rotations `[..., 3, 3]` and translations `[..., 3]`."""
-    R = np.asarray(R, np.float64)
-    t = np.asarray(t, np.float64)
-    if R.shape[-2:] != (3, 3):
-        raise ValueError(f"R must have shape [..., 3, 3], got {list(R.shape)}")
-    _check_last_dim("t", t, 3)
-    batch = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
-    T = np.zeros((*batch, 4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def invert_transform(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms `[..., 4, 4]`: (R, t) -> (R^T, -R^T t)."""
-    T = np.asarray(T, np.float64)
-    if T.shape[-2:] != (4, 4):
-        raise ValueError(f"T must have shape [..., 4, 4], got {list(T.shape)}")
-    R_t = np.swapaxes(T[..., :3, :3], -1, -2)
-    return make_transform(R_t, -np.einsum("...ij,...j->...i", R_t, T[..., :3, 3]))
-
-
-def yaw_to_quat(yaw: float | np.ndarray) -> np.ndarray:
-    """Quaternion (w, x, y, z) `[..., 4]` of a rotation by `yaw` radians about +z."""
-    half = 0.5 * np.asarray(yaw, np.float64)
-    zeros = np.zeros_like(half)
-    return np.stack([np.cos(half), zeros, zeros, np.sin(half)], axis=-1)
-
-
-def quat_to_yaw(q: np.ndarray) -> float | np.ndarray:
-    """Yaw (radians, in (-pi, pi]) of the rotated x axis, as nuScenes' `quaternion_yaw`.
-
-    `q [4]` gives a float, `q [..., 4]` an array `[...]`.
-    """
-    R = quat_to_matrix(q)
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return float(yaw) if np.ndim(yaw) == 0 else yaw
-
-
-# ----------------------------------------------------------- host calibration
-def lidar2img_from_calibration(K: np.ndarray, cam2bev: np.ndarray) -> np.ndarray:
-    """BEV frame -> image pixels `[..., 4, 4]`: K (as 4x4) @ inv(cam2bev) (float64).
-
-    Args:
-      K: `[..., 3, 3]` camera intrinsics.
-      cam2bev: `[..., 4, 4]` camera pose in the BEV frame (camera -> BEV).
-    """
-    K = np.asarray(K, np.float64)
-    cam2bev = np.asarray(cam2bev, np.float64)
-    if K.shape[-2:] != (3, 3):
-        raise ValueError(f"K must have shape [..., 3, 3], got {list(K.shape)}")
-    if cam2bev.shape[-2:] != (4, 4):
-        raise ValueError(f"cam2bev must have shape [..., 4, 4], got {list(cam2bev.shape)}")
-    K4 = np.broadcast_to(np.eye(4), (*K.shape[:-2], 4, 4)).copy()
-    K4[..., :3, :3] = K
-    return K4 @ invert_transform(cam2bev)
-
-
-def scale_lidar2img(lidar2img: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """`lidar2img [..., 4, 4]` after resizing the image by (sx, sy): diag(sx, sy, 1, 1) @ it.
-
-    Like the reference pipeline this scales pixel coordinates about the image corner
-    (u' = sx u), ignoring OpenCV's half-pixel-centre shift of 0.5 (s - 1).
-    """
-    lidar2img = np.asarray(lidar2img, np.float64)
-    if lidar2img.shape[-2:] != (4, 4):
-        raise ValueError(f"lidar2img must have shape [..., 4, 4], got {list(lidar2img.shape)}")
-    return np.diag([sx, sy, 1.0, 1.0]) @ lidar2img
-
-
-# (name, yaw deg CCW from forward, position in the ego frame (m), focal length (px)), SPEC 7.
-_NUSCENES_LIKE_CAMERAS = (
-    ("CAM_FRONT", 0.0, (1.70, 0.02, 1.51), 1266.0),
-    ("CAM_FRONT_RIGHT", -55.0, (1.55, -0.49, 1.50), 1260.0),
-    ("CAM_FRONT_LEFT", 55.0, (1.52, 0.49, 1.51), 1272.0),
-    ("CAM_BACK", 180.0, (0.03, 0.00, 1.57), 809.0),
-    ("CAM_BACK_LEFT", 110.0, (1.04, 0.48, 1.56), 1256.0),
-    ("CAM_BACK_RIGHT", -110.0, (1.02, -0.48, 1.56), 1259.0),
-)
-_NUSCENES_IMAGE_HW = (900, 1600)
-_NUSCENES_PRINCIPAL_POINT = (800.0, 480.0)
-
-
-def horizontal_camera_rotation(yaw: float) -> np.ndarray:
-    """cam -> ego rotation `[3, 3]` of a camera looking horizontally at `yaw` (rad, CCW).
-
-    Columns are the camera axes in the ego frame (x forward, y left, z up): camera z
-    (optical axis) = (cos yaw, sin yaw, 0), camera x (right) = (sin yaw, -cos yaw, 0),
-    camera y (down) = (0, 0, -1).
-    """
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]])
-
-
-def nuscenes_like_rig(scale: float = 1.0) -> dict:
-    """The nuScenes-like six-camera rig of SPEC 7, for images resized by `scale`.
-
-    Returns a dict of numpy float64 arrays:
-      names: tuple of 6 camera names (nuScenes order: front, front right, front left,
-        back, back left, back right);
-      K: `[6, 3, 3]` intrinsics (focal and principal point (800, 480) times `scale`);
-      cam2ego: `[6, 4, 4]` camera -> ego (x forward, y left, z up) poses;
-      ego2img: `[6, 4, 4]` ego -> pixels (the lidar2img when the BEV frame is the ego);
-      image_hw: (height, width) = round((900, 1600) * scale).
-    """
-    if not scale > 0:
-        raise ValueError(f"scale must be > 0, got {scale}")
-    names, Ks, poses = [], [], []
-    cx, cy = _NUSCENES_PRINCIPAL_POINT
-    for name, yaw_deg, position, focal in _NUSCENES_LIKE_CAMERAS:
-        names.append(name)
-        Ks.append(np.array([[focal, 0.0, cx], [0.0, focal, cy], [0.0, 0.0, 1.0]]))
-        poses.append(make_transform(horizontal_camera_rotation(math.radians(yaw_deg)), position))
-    K = np.diag([scale, scale, 1.0]) @ np.stack(Ks)
-    cam2ego = np.stack(poses)
-    image_hw = tuple(int(round(n * scale)) for n in _NUSCENES_IMAGE_HW)
-    return {
-        "names": tuple(names),
-        "K": K,
-        "cam2ego": cam2ego,
-        "ego2img": lidar2img_from_calibration(K, cam2ego),
-        "image_hw": image_hw,
-    }

@@ -33,7 +33,7 @@ import optax
 from jax import lax
 from jax.sharding import Mesh, PartitionSpec
 
-from bevjax import geometry
+from bevjax import constants, geometry
 
 # Cost given to NaN / inf entries of the matching cost (the reference's nan_to_num value).
 _NONFINITE_COST = 100.0
@@ -298,7 +298,7 @@ def heatmap_targets(
     gt_labels: jax.Array,
     bev_hw: tuple[int, int],
     num_classes: int,
-    pc_range: tuple[float, ...] = geometry.PC_RANGE,
+    pc_range: tuple[float, ...] = constants.PC_RANGE,
     min_radius: int = 2,
     min_overlap: float = 0.1,
 ) -> tuple[jax.Array, jax.Array]:

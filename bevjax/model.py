@@ -21,7 +21,9 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from bevjax import geometry
+from bevjax import config as config_lib
+from bevjax import constants, geometry, poses
+from bevjax.nn import shared_fields
 from bevjax.nn.backbone import build_backbone
 from bevjax.nn.encoder import BEVEncoder
 from bevjax.nn.heads import BEVHeatmapHead, BEVSegmentationHead, DetectionHead
@@ -53,7 +55,7 @@ class BEVState:
     can_bus_prev: jax.Array
 
 
-class BEVFormer(nn.Module):
+class BEVFormer(nn.Module, kw_only=True):
     """images [B, N, H, W, 3] uint8 (+ geometry and history) -> outputs dict."""
 
     # backbone and neck
@@ -91,7 +93,7 @@ class BEVFormer(nn.Module):
     sca: str = "local"
     sca_capacity: int = 0
     offsets_from: str = "query_and_history"
-    pc_range: tuple[float, ...] = geometry.PC_RANGE
+    pc_range: tuple[float, ...] = constants.PC_RANGE
     dropout: float = 0.1
     heatmap_head: bool = False  # auxiliary BEV centre heatmap (training aid, not in the paper)
     heatmap_velocity: bool = False  # ... and a velocity per centre cell
@@ -100,7 +102,7 @@ class BEVFormer(nn.Module):
     seg_layers: int = 2
     sca_offset_init_scale: float = 1.0
     legacy_shift: bool = False  # 2022 release: both TSA halves shifted (reference alignment)
-    dtype: Any = jnp.float32
+    dtype: Any = jnp.float32  # build_model: config.model.dtype ('float32' | 'bfloat16')
 
     def setup(self):
         self.image_backbone = build_backbone(
@@ -113,54 +115,14 @@ class BEVFormer(nn.Module):
             base_channels=self.backbone_base_channels,
             dtype=self.dtype,
         )
-        self.neck = FPN(self.embed_dims, self.fpn_levels, self.dtype)
-        self.encoder = BEVEncoder(
-            bev_hw=tuple(self.bev_hw),
-            embed_dims=self.embed_dims,
-            num_heads=self.num_heads,
-            ffn_dims=self.ffn_dims,
-            num_layers=self.num_encoder_layers,
-            num_levels=self.fpn_levels,
-            num_cams=self.num_cams,
-            tsa_points=self.tsa_points,
-            sca_points=self.sca_points,
-            num_pillar_heights=self.num_pillar_heights,
-            sca_mode=self.sca,
-            sca_capacity=self.sca_capacity,
-            offsets_from=self.offsets_from,
-            pc_range=tuple(self.pc_range),
-            image_hw=tuple(self.image_hw),
-            dropout=self.dropout,
-            dtype=self.dtype,
-            sca_offset_init_scale=self.sca_offset_init_scale,
-            legacy_shift=self.legacy_shift,
-        )
-        self.head = DetectionHead(
-            num_queries=self.num_queries,
-            embed_dims=self.embed_dims,
-            num_heads=self.num_heads,
-            ffn_dims=self.ffn_dims,
-            num_layers=self.num_decoder_layers,
-            num_points=self.decoder_points,
-            num_classes=self.num_classes,
-            pc_range=tuple(self.pc_range),
-            dropout=self.dropout,
-            dtype=self.dtype,
-        )
+        self.neck = FPN(out_channels=self.embed_dims, num_outs=self.fpn_levels, dtype=self.dtype)
+        # Each part takes the fields it shares with this module, by name (bevjax.nn).
+        self.encoder = BEVEncoder(**shared_fields(BEVEncoder, self))
+        self.head = DetectionHead(**shared_fields(DetectionHead, self))
         if self.seg_head:
-            self.segmentation = BEVSegmentationHead(
-                self.seg_classes,
-                self.embed_dims,
-                self.num_heads,
-                self.ffn_dims,
-                self.seg_layers,
-                self.dropout,
-                self.dtype,
-            )
+            self.segmentation = BEVSegmentationHead(**shared_fields(BEVSegmentationHead, self))
         if self.heatmap_head:
-            self.heatmap = BEVHeatmapHead(
-                self.num_classes, self.embed_dims, self.heatmap_velocity, self.dtype
-            )
+            self.heatmap = BEVHeatmapHead(**shared_fields(BEVHeatmapHead, self))
 
     def image_features(self, images: jax.Array, train: bool = False) -> list[jax.Array]:
         """images [B, N, H, W, 3] uint8 RGB -> levels [B, N, h_l, w_l, C]."""
@@ -240,8 +202,8 @@ class BEVFormer(nn.Module):
         """
         deterministic = not train
         features = self.image_features(images, train)
-        bev, diagnostics = self.encoder(
-            features, lidar2img, can_bus, history, history_valid, history_shift, deterministic
+        bev, diagnostics = self.encode_bev(
+            features, lidar2img, can_bus, history, history_valid, history_shift, train
         )
         outputs = {"bev": bev.astype(jnp.float32), "diagnostics": diagnostics}
         if with_head:
@@ -297,89 +259,31 @@ def grid_mask_keep(
     height, _ = image_hw
     k_apply, k_d, k_h, k_w = jax.random.split(key, 4)
     period = jax.random.randint(k_d, (), 2, height)
-    stripe = jnp.minimum(jnp.maximum((period * ratio + 0.5).astype(jnp.int32), 1), period - 1)
+    stripe = (period.astype(jnp.float32) * ratio + 0.5).astype(jnp.int32)
+    stripe = jnp.minimum(jnp.maximum(stripe, 1), period - 1)
     start_h = jax.random.randint(k_h, (), 0, period)
     start_w = jax.random.randint(k_w, (), 0, period)
     keep = grid_mask_stripes(period, stripe, start_h, start_w, image_hw)
     return keep | (jax.random.uniform(k_apply) > prob)
 
 
-HISTORY_ALIGNMENTS = ("exact", "reference")
-CAN_BUS_MODES = ("relative", "reference")
-
-
-def check_model_config(m: ml_collections.ConfigDict) -> None:
-    """Validate the switches of `config.model` that build_model and frame_step read."""
-    if m.dtype not in _DTYPES:
-        raise ValueError(f"config.model.dtype must be one of {tuple(_DTYPES)}, got {m.dtype!r}")
-    if m.embed_dims % m.num_heads:
-        raise ValueError(
-            f"config.model.embed_dims ({m.embed_dims}) must be divisible by num_heads "
-            f"({m.num_heads})"
-        )
-    alignment = m.get("history_alignment", "exact")
-    if alignment not in HISTORY_ALIGNMENTS:
-        raise ValueError(
-            f"config.model.history_alignment must be one of {HISTORY_ALIGNMENTS}, got {alignment!r}"
-        )
-    if m.can_bus_mode not in CAN_BUS_MODES:
-        raise ValueError(
-            f"config.model.can_bus_mode must be one of {CAN_BUS_MODES}, got {m.can_bus_mode!r}"
-        )
-    if alignment == "reference" and m.can_bus_mode != "reference":
-        raise ValueError(
-            "config.model.history_alignment='reference' reads the official can_bus (world "
-            "translation delta, absolute yaw, yaw delta in degrees): set "
-            "config.model.can_bus_mode='reference' too"
-        )
+def _frozen(value: Any) -> Any:
+    """Config values as hashable module fields: lists (e.g. from a JSON-stored config)
+    become tuples."""
+    if isinstance(value, (list, tuple)):
+        return tuple(_frozen(v) for v in value)
+    return value
 
 
 def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
-    """The BEVFormer module of `config.model` (plain fields only)."""
+    """The BEVFormer module of `config.model`: every module field is the config key of
+    the same name (validated first; a key an older config lacks keeps the field's
+    default)."""
     m = config.model
-    check_model_config(m)
-    return BEVFormer(
-        backbone=m.backbone,
-        backbone_style=m.backbone_style,
-        backbone_out_indices=tuple(m.backbone_out_indices),
-        backbone_dcn=bool(m.backbone_dcn),
-        cnn_widths=tuple(m.cnn_widths),
-        cnn_strides=tuple(m.get("cnn_strides", ())),
-        backbone_base_channels=int(m.get("backbone_base_channels", 64)),
-        fpn_levels=int(m.fpn_levels),
-        image_mean=tuple(m.image_mean),
-        image_std=tuple(m.image_std),
-        image_bgr=bool(m.image_bgr),
-        image_hw=tuple(m.image_hw),
-        image_valid_hw=tuple(m.get("image_valid_hw", ())),
-        grid_mask_prob=float(m.get("grid_mask_prob", 0.0)),
-        num_cams=int(m.num_cams),
-        embed_dims=int(m.embed_dims),
-        num_heads=int(m.num_heads),
-        ffn_dims=int(m.ffn_dims),
-        bev_hw=tuple(m.bev_hw),
-        num_encoder_layers=int(m.num_encoder_layers),
-        num_decoder_layers=int(m.num_decoder_layers),
-        num_queries=int(m.num_queries),
-        num_classes=int(m.num_classes),
-        tsa_points=int(m.tsa_points),
-        sca_points=int(m.sca_points),
-        decoder_points=int(m.decoder_points),
-        num_pillar_heights=int(m.num_pillar_heights),
-        sca=m.sca,
-        sca_capacity=int(m.sca_capacity),
-        offsets_from=m.offsets_from,
-        pc_range=tuple(m.pc_range),
-        dropout=float(m.dropout),
-        heatmap_head=bool(m.get("heatmap_head", False)),
-        heatmap_velocity=bool(m.get("heatmap_velocity", False)),
-        seg_head=bool(m.get("seg_head", False)),
-        seg_classes=int(m.get("seg_classes", 5)),
-        seg_layers=int(m.get("seg_layers", 2)),
-        sca_offset_init_scale=float(m.get("sca_offset_init_scale", 1.0)),
-        legacy_shift=bool(m.get("legacy_shift", False)),
-        dtype=_DTYPES[m.dtype],
-    )
+    config_lib.validate_model(m)
+    fields = {name: _frozen(value) for name, value in shared_fields(BEVFormer, m).items()}
+    fields["dtype"] = _DTYPES[m.dtype]
+    return BEVFormer(**fields)
 
 
 # ------------------------------------------------------------------------- state
@@ -397,33 +301,10 @@ def init_state(config: ml_collections.ConfigDict, batch_size: int) -> BEVState:
     )
 
 
-def _relative_motion(prev: jax.Array, cur: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Motion from pose prev to pose cur (both [4, 4] BEV -> world), cancellation-safe.
-
-    Returns (delta [3] = R_cur^T (t_cur - t_prev), the motion in the current frame;
-    rotation [3, 3] = R_prev^T R_cur; angle [] the rotation angle in radians).
-    """
-    r_prev, r_cur = prev[:3, :3], cur[:3, :3]
-    delta = r_cur.T @ (cur[:3, 3] - prev[:3, 3])
-    rotation = r_prev.T @ r_cur
-    # angle from the trace, written via R - I so that small angles keep their precision
-    trace_minus_3 = jnp.trace(r_prev.T @ (r_cur - r_prev))
-    cos_angle = jnp.clip(1.0 + 0.5 * trace_minus_3, -1.0, 1.0)
-    return delta, rotation, jnp.arccos(cos_angle)
-
-
-def _quaternion_wxyz(rotation: jax.Array) -> jax.Array:
-    """[3, 3] rotation -> [4] unit quaternion (w, x, y, z), w >= 0 (data.common's rule)."""
-    r = rotation
-    w = jnp.sqrt(jnp.maximum(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
-    x = jnp.sqrt(jnp.maximum(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2
-    y = jnp.sqrt(jnp.maximum(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2
-    z = jnp.sqrt(jnp.maximum(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2
-    x = jnp.copysign(x, r[2, 1] - r[1, 2])
-    y = jnp.copysign(y, r[0, 2] - r[2, 0])
-    z = jnp.copysign(z, r[1, 0] - r[0, 1])
-    q = jnp.stack([w, x, y, z])
-    return q / jnp.maximum(jnp.linalg.norm(q), 1e-12)
+def _relative_motion(prev: jax.Array, cur: jax.Array) -> poses.RelativeMotion:
+    """`poses.relative_motion` of poses prev, cur [B, 4, 4] (BEV -> world), in their dtype:
+    fields [B, ...] (delta [B, 3], rotation [B, 3, 3], angle [B], yaw [B], ...)."""
+    return jax.vmap(lambda p, c: poses.relative_motion(p, c, xp=jnp))(prev, cur)
 
 
 def scene_continues(
@@ -433,7 +314,7 @@ def scene_continues(
     |time gap| <= max_time_gap, translation <= max_pose_jump_m, rotation <=
     max_pose_jump_deg)."""
     m = config.model
-    _, _, angle = jax.vmap(_relative_motion)(state.bev2global, frame["bev2global"])
+    angle = _relative_motion(state.bev2global, frame["bev2global"]).angle
     step = state.bev2global[:, :3, 3] - frame["bev2global"][:, :3, 3]
     distance = jnp.sqrt(jnp.sum(step * step, axis=-1))
     gap = jnp.abs(frame["timestamp"] - state.timestamp)
@@ -451,12 +332,13 @@ def relative_can_bus(
 ) -> jax.Array:
     """can_bus [B, 18] with slots 0:3 (translation delta), 3:7 (relative rotation, wxyz)
     and 16:18 (relative yaw rad, deg) recomputed from the poses; zeros where the sequence
-    does not continue (all 18 values, as at a scene's first frame)."""
-    delta, rotation, _ = jax.vmap(_relative_motion)(prev_bev2global, cur_bev2global)
-    quaternion = jax.vmap(_quaternion_wxyz)(rotation)
-    yaw = jnp.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
+    does not continue (all 18 values, as at a scene's first frame). The same math as the
+    host's `data.common.can_bus_vectors` ('relative' layout), from `bevjax.poses`."""
+    motion = _relative_motion(prev_bev2global, cur_bev2global)
+    quaternion = poses.matrix_to_quat(motion.rotation, xp=jnp)
+    yaw = motion.yaw[:, None]
     can_bus = jnp.concatenate(
-        [delta, quaternion, can_bus[:, 7:16], yaw[:, None], jnp.degrees(yaw)[:, None]], axis=-1
+        [motion.delta, quaternion, can_bus[:, 7:16], yaw, jnp.degrees(yaw)], axis=-1
     )
     return jnp.where(continues[:, None], can_bus, 0.0)
 
@@ -498,8 +380,8 @@ def history_for_frame(
     no_shift = jnp.zeros((bev.shape[0], 2), jnp.float32)
     if not m.align_history:
         return bev, no_shift
-    if m.get("history_alignment", "exact") == "reference":
-        center = tuple(float(c) for c in m.get("rotate_center", (100.0, 100.0)))
+    if m.history_alignment == "reference":
+        center = tuple(float(c) for c in m.rotate_center)
         rotated = jax.vmap(
             lambda b, angle: geometry.reference_rotate_history(b, angle, bev_hw, center)
         )(bev, can_bus[:, 17])
@@ -551,7 +433,7 @@ def frame_step(
     m = config.model
     model = build_model(config)
     frame = _prepare_frame(frame)
-    if train and (m.dropout > 0 or m.get("grid_mask_prob", 0.0) > 0) and rng is None:
+    if train and (m.dropout > 0 or m.grid_mask_prob > 0) and rng is None:
         raise ValueError("frame_step(train=True) needs rng (dropout or GridMask is on)")
 
     continues = scene_continues(state, frame, config)
@@ -561,7 +443,7 @@ def frame_step(
         can_bus = relative_can_bus(
             frame["can_bus"], state.bev2global, frame["bev2global"], continues
         )
-    else:  # 'reference' (check_model_config has validated the mode)
+    else:  # 'reference' (config.validate_model has checked the mode)
         can_bus = reference_can_bus(frame["can_bus"], state.can_bus_prev, continues)
     history, history_shift = history_for_frame(
         state.bev, state.bev2global, frame["bev2global"], can_bus, config

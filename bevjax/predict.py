@@ -8,12 +8,14 @@
 
 `predict` checks the frame's keys, shapes and dtypes before tracing (also the per-example
 shapes when it runs under `jax.vmap` or inside a caller's `lax.scan`) and raises a
-ValueError / KeyError that names the key and the expected shape.
+ValueError / KeyError that names the key and the expected shape. `model_inputs(batch)`
+picks the model's keys of a loader batch in device dtypes; `predict_mcap` runs a whole
+MCAP log and writes the detections as one.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
@@ -152,7 +154,7 @@ def make_predict_fn(
     detections: boxes [B, K, 9] (x, y, z, w, l, h, yaw, vx, vy in the BEV frame), scores
     [B, K], labels [B, K] int32, valid [B, K] bool, K = config.model.max_detections; with
     `config.model.seg_head` also seg [B, S, H, W] float32, the BEV map probabilities
-    (`bevjax.eval.segmentation.SEG_CLASSES`; row = y, column = x of the BEV frame).
+    (`bevjax.constants.SEG_CLASSES`; row = y, column = x of the BEV frame).
     """
     m = config.model
 
@@ -182,3 +184,73 @@ def make_predict_fn(
         return jitted(variables, state, frame)
 
     return predict
+
+
+def model_inputs(batch: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The model's keys (`FRAME_KEYS`) of a host batch [B, ...] in device dtypes
+    (`bevjax.data.loader.device_arrays`: float64 narrowed to float32); the rest (GT,
+    sample tokens) is left out."""
+    from bevjax.data import loader
+
+    missing = [k for k in FRAME_KEYS if k not in batch]
+    if missing:
+        raise KeyError(f"frame batch lacks {missing} (the model reads {list(FRAME_KEYS)})")
+    return loader.device_arrays({k: batch[k] for k in FRAME_KEYS})
+
+
+# ------------------------------------------------------------------------------ MCAP
+def predict_mcap(
+    config: ml_collections.ConfigDict,
+    variables: Mapping[str, Any],
+    input_path: str,
+    output_path: str,
+    *,
+    copy_input: bool = True,
+    score_threshold: float = 0.2,
+) -> dict[str, float]:
+    """Detections of every keyframe of the MCAP log `input_path` (read by
+    `bevjax.data.mcap_io.McapSource`, resized / padded as in training, the history
+    carried frame to frame) written to `output_path` as foxglove.SceneUpdate on
+    /bevformer/detections at each keyframe's log time; with `copy_input` the input
+    streams too, so an MCAP viewer shows the detections over the cameras.
+
+    Returns {'frames', 'boxes', 'seconds_per_frame'} (latency of predict after the
+    first, compiling, frame).
+    """
+    import time
+
+    from bevjax.data import loader
+    from bevjax.data.mcap_io import McapDetectionWriter, McapSource
+
+    bev_frame = "ego" if config.data.bev_frame == "ego" else "lidar"
+    source = McapSource(input_path, bev_frame=bev_frame)
+    if len(source) == 0:
+        raise ValueError(f"{input_path}: no complete keyframes")
+    predict = make_predict_fn(config)
+    state = init_state(config, 1)
+    no_augmentation = {"scale": 1.0, "flip": False}
+    boxes_written, latencies = 0, []
+    with McapDetectionWriter(output_path, copy_from=input_path if copy_input else None) as writer:
+        for index in range(len(source)):
+            frame = loader.prepare_frame(source[index], config.data, no_augmentation)
+            inputs = model_inputs({k: np.asarray(frame[k])[None] for k in FRAME_KEYS})
+            start = time.perf_counter()
+            detections, state = predict(variables, state, inputs)
+            detections = jax.tree.map(lambda x: np.asarray(x)[0], detections)
+            latencies.append(time.perf_counter() - start)
+            keep = detections["valid"] & (detections["scores"] >= score_threshold)
+            writer.write(
+                int(frame["log_time_ns"]),
+                detections["boxes"],
+                detections["scores"],
+                detections["labels"],
+                np.asarray(frame["bev2global"], np.float64),
+                valid=keep,
+            )
+            boxes_written += int(keep.sum())
+    steady = latencies[1:] or latencies
+    return {
+        "frames": len(source),
+        "boxes": boxes_written,
+        "seconds_per_frame": float(np.mean(steady)),
+    }

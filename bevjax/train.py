@@ -1,8 +1,9 @@
-"""Training machinery: state, optimiser, the sharded train step, checkpoints.
+"""Training machinery: state, optimiser, the sharded train step, limits and stops.
 
-The host loop lives in `experiments/train.py`; this module gives it the pieces, in the
-order a big_vision trainer reads: mesh -> input -> model/state -> optimiser -> update ->
-shard -> checkpoint. One `train_step(state, batch)` function serves every parallel mode:
+The host loop is `bevjax.loop.train_and_evaluate`; this module gives it the pieces, in
+the order a big_vision trainer reads: mesh -> input -> model/state -> optimiser -> update
+-> shard (checkpoints: `bevjax.checkpoint`). One `train_step(state, batch)` function
+serves every parallel mode:
 
 - one device, or `jax.jit` over a `jax.make_mesh((n,), ('data',))` mesh with the state
   replicated and the batch sharded along B (`NamedSharding`); the matcher runs per
@@ -15,9 +16,7 @@ All modes give the same loss and update for the same global batch (tests/test_tr
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import json
 import logging
 import os
 from collections.abc import Callable, Mapping
@@ -88,19 +87,13 @@ def check_batch_size(config: ml_collections.ConfigDict, mesh: Mesh) -> None:
 
 # ----------------------------------------------------------------------------- input
 def device_batch(batch: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """Only the numeric arrays of a host batch, float64 narrowed to float32.
-
-    Strings (sample tokens) and other host-only values stay on the host.
+    """Only the numeric arrays of a host batch, in device dtypes (`loader.device_arrays`:
+    floats -> float32, integers other than uint8 -> int32). Strings (sample tokens) and
+    other host-only values stay on the host.
     """
-    out = {}
-    for name, value in batch.items():
-        array = np.asarray(value)
-        if array.dtype.kind not in "biuf":
-            continue
-        if array.dtype == np.float64:
-            array = array.astype(np.float32)
-        out[name] = array
-    return out
+    from bevjax.data import loader  # the grain pipeline: only where batches come from it
+
+    return loader.device_arrays(batch)
 
 
 def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh, mode: str) -> dict[str, Any]:
@@ -270,12 +263,6 @@ def model_forward(config: ml_collections.ConfigDict) -> ForwardFn:
     return forward
 
 
-def default_param_labels(params: PyTree) -> PyTree:
-    from bevjax import model
-
-    return model.param_labels(params)
-
-
 # ----------------------------------------------------------------------------- update
 def _all_finite(tree: PyTree) -> jax.Array:
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
@@ -288,6 +275,91 @@ _AUX_LOSSES = ("loss_heatmap", "loss_heatmap_velocity", "loss_seg")
 _LIMIT_COUNTS = ("sca_overflow", "gt_truncated")
 
 
+def clip_loss(
+    outputs: Mapping[str, Any],
+    batch: Mapping[str, jax.Array],
+    config: ml_collections.ConfigDict,
+    axis_name: str | None = None,
+    mesh: Mesh | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """(loss [], aux) of the model outputs of a clip batch against its last frame's GT:
+    the detection loss, + the auxiliary heatmap / velocity / segmentation losses of the
+    heads that produced outputs, + the counts of what static limits dropped (aux
+    'sca_overflow', 'gt_truncated'). Under pmap each device's share of the global loss."""
+    gt_boxes, gt_labels = batch["gt_boxes"][:, -1], batch["gt_labels"][:, -1]
+    loss, aux = losses.detection_loss(
+        outputs["cls_logits"],
+        outputs["box_code"],
+        gt_boxes,
+        gt_labels,
+        config,
+        axis_name=axis_name,
+        mesh=mesh,
+    )
+    if "bev_heatmap" in outputs:  # the auxiliary dense head (config.model.heatmap_head)
+        aux["loss_heatmap"] = losses.heatmap_loss(
+            outputs["bev_heatmap"], gt_boxes, gt_labels, config, axis_name=axis_name
+        )
+        loss = loss + aux["loss_heatmap"]
+    if "bev_velocity" in outputs:  # config.model.heatmap_velocity
+        aux["loss_heatmap_velocity"] = losses.heatmap_velocity_loss(
+            outputs["bev_velocity"], gt_boxes, gt_labels, config, axis_name=axis_name
+        )
+        loss = loss + aux["loss_heatmap_velocity"]
+    if "seg_logits" in outputs:  # config.model.seg_head
+        if "gt_seg" not in batch:
+            raise ValueError(
+                "config.model.seg_head is on but the batch has no 'gt_seg' [B, T, S, H, W] "
+                "masks: the data source gives none (only the synthetic world does)"
+            )
+        aux["loss_seg"] = losses.segmentation_loss(
+            outputs["seg_logits"], batch["gt_seg"][:, -1], config, axis_name=axis_name
+        )
+        loss = loss + aux["loss_seg"]
+    # Silent limits made visible: SCA hits beyond config.model.sca_capacity and GT
+    # boxes beyond config.data.max_gt (dropped on the host) in the trained frame.
+    if "diagnostics" in outputs:
+        aux["sca_overflow"] = jnp.sum(outputs["diagnostics"]["sca_overflow"])
+    if "gt_truncated" in batch:
+        aux["gt_truncated"] = jnp.sum(batch["gt_truncated"][:, -1])
+    return loss, aux
+
+
+def _sum_over_devices(loss, grads, aux, axis_name: str | None):
+    """pmap: each device returned its share of the global loss; sum loss, gradients and
+    the reported losses / counts over the devices (jit and one device: unchanged)."""
+    if axis_name is None:
+        return loss, grads, aux
+    loss, grads = lax.psum((loss, grads), axis_name)
+    summed = ("loss_cls", "loss_box", *_AUX_LOSSES, *_LIMIT_COUNTS)
+    aux = {k: lax.psum(v, axis_name) if k in summed else v for k, v in aux.items()}
+    return loss, grads, aux
+
+
+def _apply_if_finite(
+    state: TrainState, grads: PyTree, finite: jax.Array, tx: optax.GradientTransformation
+) -> TrainState:
+    """The optimiser update where `finite`; otherwise parameters and optimiser state are
+    kept and the skip counted. `step` always advances."""
+    # optax's Adam bias correction raises a float to an int32 count, which JAX's strict
+    # dtype promotion refuses: the update runs under standard promotion whatever the
+    # caller's setting (the rest of the step stays strict-clean).
+    with jax.numpy_dtype_promotion("standard"):
+        updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+
+    def keep_if_finite(new, old):
+        return jnp.where(finite, new, old)
+
+    return state.replace(
+        step=state.step + 1,
+        params=jax.tree.map(keep_if_finite, new_params, state.params),
+        opt_state=jax.tree.map(keep_if_finite, new_opt_state, state.opt_state),
+        nonfinite_total=state.nonfinite_total + (~finite).astype(jnp.int32),
+        nonfinite_in_a_row=jnp.where(finite, 0, state.nonfinite_in_a_row + 1),
+    )
+
+
 def train_step(
     state: TrainState,
     batch: Mapping[str, jax.Array],
@@ -297,15 +369,13 @@ def train_step(
     forward: ForwardFn,
     axis_name: str | None = None,
     mesh: Mesh | None = None,
-    with_grads: bool = False,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimiser step on a clip batch.
 
     batch: clip arrays [B, T, ...] (B global under jit, per device under pmap) with
     `gt_boxes [B, T, M, 9]` and `gt_labels [B, T, M]`; only the last frame's GT is used.
     A non-finite loss or gradient skips the update (parameters and optimiser state kept)
-    and is counted; `step` always advances. `with_grads` adds the (global) gradients to
-    the metrics under 'grads' (for tests).
+    and is counted; `step` always advances.
     """
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     if axis_name is not None:  # independent dropout per device
@@ -313,76 +383,13 @@ def train_step(
 
     def loss_fn(params):
         outputs = forward({"params": params, **state.model_state}, batch, rng, train=True)
-        loss, aux = losses.detection_loss(
-            outputs["cls_logits"],
-            outputs["box_code"],
-            batch["gt_boxes"][:, -1],
-            batch["gt_labels"][:, -1],
-            config,
-            axis_name=axis_name,
-            mesh=mesh,
-        )
-        if "bev_heatmap" in outputs:  # the auxiliary dense head (config.model.heatmap_head)
-            aux["loss_heatmap"] = losses.heatmap_loss(
-                outputs["bev_heatmap"],
-                batch["gt_boxes"][:, -1],
-                batch["gt_labels"][:, -1],
-                config,
-                axis_name=axis_name,
-            )
-            loss = loss + aux["loss_heatmap"]
-        if "bev_velocity" in outputs:  # config.model.heatmap_velocity
-            aux["loss_heatmap_velocity"] = losses.heatmap_velocity_loss(
-                outputs["bev_velocity"],
-                batch["gt_boxes"][:, -1],
-                batch["gt_labels"][:, -1],
-                config,
-                axis_name=axis_name,
-            )
-            loss = loss + aux["loss_heatmap_velocity"]
-        if "seg_logits" in outputs:  # config.model.seg_head
-            if "gt_seg" not in batch:
-                raise ValueError(
-                    "config.model.seg_head is on but the batch has no 'gt_seg' [B, T, S, H, W] "
-                    "masks: the data source gives none (only the synthetic world does)"
-                )
-            aux["loss_seg"] = losses.segmentation_loss(
-                outputs["seg_logits"], batch["gt_seg"][:, -1], config, axis_name=axis_name
-            )
-            loss = loss + aux["loss_seg"]
-        # Silent limits made visible: SCA hits beyond config.model.sca_capacity and GT
-        # boxes beyond config.data.max_gt (dropped on the host) in the trained frame.
-        if "diagnostics" in outputs:
-            aux["sca_overflow"] = jnp.sum(outputs["diagnostics"]["sca_overflow"])
-        if "gt_truncated" in batch:
-            aux["gt_truncated"] = jnp.sum(batch["gt_truncated"][:, -1])
-        return loss, aux
+        return clip_loss(outputs, batch, config, axis_name=axis_name, mesh=mesh)
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    if axis_name is not None:  # each device returned its share of the global loss
-        loss, grads = lax.psum((loss, grads), axis_name)
-        aux = dict(aux, loss_cls=lax.psum(aux["loss_cls"], axis_name))
-        aux = dict(aux, loss_box=lax.psum(aux["loss_box"], axis_name))
-        for key in (*_AUX_LOSSES, *_LIMIT_COUNTS):
-            if key in aux:
-                aux = dict(aux, **{key: lax.psum(aux[key], axis_name)})
-
+    loss, grads, aux = _sum_over_devices(loss, grads, aux, axis_name)
     finite = jnp.isfinite(loss) & _all_finite(grads)
-    updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
-    new_params = optax.apply_updates(state.params, updates)
-
-    def keep_if_finite(new, old):
-        return jnp.where(finite, new, old)
-
-    skipped = (~finite).astype(jnp.int32)
     applied_updates = state.step - state.nonfinite_total  # the schedule's count
-    new_state = state.replace(
-        step=state.step + 1,
-        params=jax.tree.map(keep_if_finite, new_params, state.params),
-        opt_state=jax.tree.map(keep_if_finite, new_opt_state, state.opt_state),
-        nonfinite_total=state.nonfinite_total + skipped,
-        nonfinite_in_a_row=jnp.where(finite, 0, state.nonfinite_in_a_row + 1),
-    )
+    new_state = _apply_if_finite(state, grads, finite, tx)
     metrics = {
         "loss": loss,
         "loss_cls": aux["loss_cls"][-1],
@@ -393,11 +400,7 @@ def train_step(
         "finite": finite,
         "nonfinite_in_a_row": new_state.nonfinite_in_a_row,
     }
-    for key in (*_AUX_LOSSES, *_LIMIT_COUNTS):
-        if key in aux:
-            metrics[key] = aux[key]
-    if with_grads:
-        metrics["grads"] = grads
+    metrics.update({k: aux[k] for k in (*_AUX_LOSSES, *_LIMIT_COUNTS) if k in aux})
     return new_state, metrics
 
 
@@ -408,7 +411,6 @@ def make_train_step(
     mesh: Mesh | None = None,
     *,
     forward: ForwardFn | None = None,
-    with_grads: bool = False,
 ) -> Callable[[TrainState, Mapping[str, Any]], tuple[TrainState, dict[str, jax.Array]]]:
     """The compiled train step for `config.parallel.mode`, donating the state.
 
@@ -419,9 +421,7 @@ def make_train_step(
     """
     mesh = mesh if mesh is not None else make_mesh(config)
     forward = forward if forward is not None else model_forward(config)
-    step = functools.partial(
-        train_step, config=config, tx=tx, forward=forward, with_grads=with_grads
-    )
+    step = functools.partial(train_step, config=config, tx=tx, forward=forward)
     mode = config.parallel.mode
     if mode == "jit":
         replicated = replicated_sharding(mesh)
@@ -460,108 +460,6 @@ def unreplicate(tree: PyTree, mode: str) -> PyTree:
     return tree
 
 
-# ------------------------------------------------------------------------- checkpoint
-def _data_state_to_json(data_state: Any) -> dict[str, Any]:
-    """A grain iterator state (dict, bytes or str) as a JSON-serialisable dict."""
-    if data_state is None:
-        return {"kind": "none"}
-    if isinstance(data_state, bytes):
-        return {"kind": "bytes", "value": data_state.decode("utf-8")}
-    if isinstance(data_state, str):
-        return {"kind": "str", "value": data_state}
-    return {"kind": "json", "value": json.loads(json.dumps(data_state))}
-
-
-def _data_state_from_json(stored: Mapping[str, Any]) -> Any:
-    kind = stored.get("kind")
-    if kind == "none":
-        return None
-    if kind == "bytes":
-        return stored["value"].encode("utf-8")
-    if kind in ("str", "json"):
-        return stored["value"]
-    raise ValueError(f"checkpoint data state: unknown kind {kind!r}")
-
-
-@dataclasses.dataclass
-class Checkpointer:
-    """orbax `CheckpointManager`: asynchronous, atomic (written to a temporary directory
-    and renamed when complete, so an interrupted save is never listed), keeping the last
-    `keep` steps. Each checkpoint holds the `TrainState` and the data iterator state."""
-
-    directory: str
-    keep: int = 3
-    async_save: bool = True
-
-    def __post_init__(self):
-        import orbax.checkpoint as ocp
-
-        self._ocp = ocp
-        self.directory = os.path.abspath(self.directory)
-        options = ocp.CheckpointManagerOptions(
-            max_to_keep=self.keep,
-            create=True,
-            enable_async_checkpointing=self.async_save,
-            # Leftovers of a save killed half-way are removed, never read.
-            cleanup_tmp_directories=True,
-        )
-        self.manager = ocp.CheckpointManager(self.directory, options=options)
-
-    def latest_step(self) -> int | None:
-        return self.manager.latest_step()
-
-    def all_steps(self) -> list[int]:
-        return list(self.manager.all_steps())
-
-    def save(self, step: int, state: TrainState, data_state: Any = None) -> bool:
-        """Start saving `state` (one copy, not the pmap stack) at `step`."""
-        ocp = self._ocp
-        return self.manager.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
-                data=ocp.args.JsonSave(_data_state_to_json(data_state)),
-            ),
-            force=True,
-        )
-
-    def restore(
-        self, abstract_state: TrainState, step: int | None = None
-    ) -> tuple[TrainState, Any]:
-        """(state, data_state) of `step` (default: the latest complete one).
-
-        abstract_state: `jax.eval_shape` of the state, leaves `jax.ShapeDtypeStruct` with
-        the shardings to restore into (see `abstract_train_state`).
-        """
-        ocp = self._ocp
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
-        restored = self.manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract_state),
-                data=ocp.args.JsonRestore(),
-            ),
-        )
-        return restored["state"], _data_state_from_json(restored["data"])
-
-    def wait(self) -> None:
-        self.manager.wait_until_finished()
-
-    def close(self) -> None:
-        self.manager.wait_until_finished()
-        self.manager.close()
-
-
-def abstract_train_state(
-    make_state: Callable[[], TrainState], sharding: jax.sharding.Sharding
-) -> TrainState:
-    """`jax.eval_shape` of `make_state` with every leaf given `sharding` (no allocation)."""
-    shapes = jax.eval_shape(make_state)
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
-
-
 class LimitWarnings:
     """Warns once per kind when a static limit drops data during training: SCA hits
     beyond `config.model.sca_capacity` (metric 'sca_overflow') and GT boxes beyond
@@ -582,8 +480,8 @@ class LimitWarnings:
 
     def __init__(self, config: ml_collections.ConfigDict):
         self._limits = {
-            "sca_overflow": config.model.get("sca_capacity", 0),
-            "gt_truncated": config.data.get("max_gt", 0),
+            "sca_overflow": config.model.sca_capacity,
+            "gt_truncated": config.data.max_gt,
         }
         self.warned: set[str] = set()
 

@@ -13,6 +13,9 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from bevjax import poses
+from bevjax.constants import PC_RANGE
+
 # One colour per class (RGB), SPEC 6 order: car, truck, construction_vehicle, bus,
 # trailer, barrier, motorcycle, bicycle, pedestrian, traffic_cone.
 CLASS_COLOURS = (
@@ -28,7 +31,7 @@ CLASS_COLOURS = (
     (47, 79, 79),
 )
 GT_COLOUR = (0, 200, 0)
-# The 12 edges of the corner order of `box_corners` (bottom 0-3, top 4-7).
+# The 12 edges of the corner order of `poses.box_corners` (bottom 0-3, top 4-7).
 _EDGES = (
     (0, 1),
     (1, 2),
@@ -45,28 +48,6 @@ _EDGES = (
 )
 
 
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """boxes [M, 9] -> corners [M, 8, 3]: bottom face then top face, counter-clockwise from
-    front-left (front = +length axis)."""
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 9)
-    half_l, half_w, half_h = boxes[:, 4] / 2, boxes[:, 3] / 2, boxes[:, 5] / 2
-    along = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6])], -1)  # [M, 2]
-    across = np.stack([-along[:, 1], along[:, 0]], -1)
-    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)  # (length, width)
-    footprint = (
-        boxes[:, None, :2]
-        + signs[None, :, 0:1] * half_l[:, None, None] * along[:, None, :]
-        + signs[None, :, 1:2] * half_w[:, None, None] * across[:, None, :]
-    )  # [M, 4, 2]
-    bottom = np.concatenate(
-        [footprint, (boxes[:, 2] - half_h)[:, None, None] * np.ones((1, 4, 1))], -1
-    )
-    top = np.concatenate(
-        [footprint, (boxes[:, 2] + half_h)[:, None, None] * np.ones((1, 4, 1))], -1
-    )
-    return np.concatenate([bottom, top], axis=1)
-
-
 def draw_on_camera(
     image: np.ndarray,
     lidar2img: np.ndarray,
@@ -77,7 +58,7 @@ def draw_on_camera(
     """image [H, W, 3] uint8 RGB with the wireframes of `boxes [M, 9]` drawn through
     `lidar2img [4, 4]`; edges behind the camera are skipped, the front face is crossed."""
     out = np.ascontiguousarray(image.copy())
-    corners = box_corners(boxes)  # [M, 8, 3]
+    corners = poses.box_corners(np.reshape(boxes, (-1, 9)))  # [M, 8, 3]
     if len(corners) == 0:
         return out
     homogeneous = np.concatenate([corners, np.ones(corners.shape[:2] + (1,))], -1)
@@ -89,7 +70,7 @@ def draw_on_camera(
         if not np.any(depth[m] > 0.1):
             continue
         colour = tuple(int(c) for c in colours[m])
-        edges = list(_EDGES) + [(0, 5), (1, 4)]  # cross on the front face
+        edges = list(_EDGES) + [(0, 7), (3, 4)]  # cross on the front face (corners 0, 3, 7, 4)
         for a, b in edges:
             if depth[m, a] <= 0.1 or depth[m, b] <= 0.1:
                 continue
@@ -107,7 +88,7 @@ def draw_on_camera(
     return out
 
 
-# Map classes (bevjax.eval.segmentation.SEG_CLASSES) tinted under the boxes: road,
+# Map classes (bevjax.constants.SEG_CLASSES) tinted under the boxes: road,
 # lane, ped_crossing, vehicles (car is inside vehicles).
 SEG_COLOURS = {2: (70, 70, 70), 3: (0, 160, 90), 4: (0, 170, 200), 1: (40, 60, 200)}
 
@@ -125,7 +106,7 @@ def draw_bev(
     pred_boxes: np.ndarray,
     pred_labels: np.ndarray,
     gt_boxes: np.ndarray,
-    pc_range: Sequence[float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+    pc_range: Sequence[float] = PC_RANGE,
     size_px: int = 512,
     seg: np.ndarray | None = None,
 ) -> np.ndarray:
@@ -151,7 +132,7 @@ def draw_bev(
         (gt_boxes, [GT_COLOUR] * len(gt_boxes), 2),
         (pred_boxes, [CLASS_COLOURS[int(c) % 10] for c in pred_labels], 1),
     ):
-        corners = box_corners(boxes)[:, :4, :2]
+        corners = poses.bev_corners(np.reshape(boxes, (-1, 9)))  # [M, 4, 2]
         for m in range(len(corners)):
             polygon = to_px(corners[m])
             cv2.polylines(canvas, [polygon], True, tuple(int(c) for c in colours[m]), thickness)
@@ -175,7 +156,7 @@ def detection_figure(
     scores: np.ndarray,
     score_threshold: float = 0.3,
     camera_width: int = 400,
-    pc_range: Sequence[float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+    pc_range: Sequence[float] = PC_RANGE,
     seg: np.ndarray | None = None,
 ) -> np.ndarray:
     """One frame's picture [H', W', 3] uint8 RGB: the six cameras (2 x 3: front left,

@@ -33,13 +33,12 @@ import numpy as np
 from absl import app, flags
 
 from bevjax import checkpoint as checkpoint_lib
-from bevjax import data, viz
+from bevjax import config as config_lib
+from bevjax import constants, data, loop, viz
+from bevjax import evaluate as evaluate_lib
 from bevjax import predict as predict_lib
 from bevjax.data import splits
 from bevjax.eval import detection
-from experiments import train as train_script
-from experiments.configs import synthetic
-from scripts.predict_mcap import predict_mcap
 
 _STEPS = flags.DEFINE_integer("demo_steps", 1200, "Training steps of each model.")
 _WORKDIR = flags.DEFINE_string("demo_workdir", "runs/demo", "Output directory.")
@@ -48,17 +47,15 @@ _STATIC = flags.DEFINE_bool(
     "demo_static", False, "Also train the static model (temporal vs static mAVE)."
 )
 
-SUMMARY_KEYS = ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
+SUMMARY_KEYS = constants.METRIC_KEYS
 
 
 def _configs(steps: int):
-    temporal = synthetic.get_config("nano")
-    temporal.train.steps = steps
-    temporal.train.checkpoint_every = max(steps // 2, 1)
-    static = synthetic.get_config("nano_static")
-    static.train.steps = steps
-    static.train.checkpoint_every = max(steps // 2, 1)
-    static.train.clip_length = 1  # no history to build: single frames
+    """The temporal and the static nano (single frames: no history to build)."""
+    temporal = config_lib.synthetic_config("nano", steps=steps)
+    static = config_lib.synthetic_config("nano_static", steps=steps)
+    for config in (temporal, static):
+        config.train.checkpoint_every = max(steps // 2, 1)
     return temporal, static
 
 
@@ -66,12 +63,8 @@ def _figure(config, variables, path: str, history_frames: int = 5) -> None:
     """A held-out frame after `history_frames` frames of its scene (history warm)."""
     predict = predict_lib.make_predict_fn(config)
     state = predict_lib.init_state(config, 1)
-    frames = train_script.eval_frames(config)
-    for index, batch in enumerate(frames):
-        inputs = train_script.train_lib.device_batch(
-            {k: batch[k] for k in train_script.model_lib.FRAME_KEYS}
-        )
-        detections, state = predict(variables, state, inputs)
+    for index, batch in enumerate(evaluate_lib.eval_frames(config)):
+        detections, state = predict(variables, state, predict_lib.model_inputs(batch))
         if index == history_frames:
             frame = {k: np.asarray(v)[0] for k, v in batch.items()}
             detections = jax.tree.map(lambda x: np.asarray(x)[0], detections)
@@ -111,7 +104,7 @@ def _markdown(rows: dict[str, dict[str, float]], steps: int, minutes: float) -> 
 def main(argv):
     del argv
     start = time.perf_counter()
-    train_script.quiet_logs()
+    loop.quiet_logs()
     # Compiled executables are reused by a rerun (and by the second model's evaluation).
     jax.config.update("jax_compilation_cache_dir", os.path.abspath(".jax_cache"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
@@ -126,26 +119,26 @@ def main(argv):
 
     print("[2/5] untrained nano on the held-out scenes", flush=True)
     untrained_variables = predict_lib.init_params(temporal, jax.random.key(temporal.seed))
-    untrained, _, _ = train_script.evaluate_detections(
-        temporal, untrained_variables, train_script.eval_frames(temporal)
+    untrained, _, _ = evaluate_lib.evaluate_detections(
+        temporal, untrained_variables, evaluate_lib.eval_frames(temporal)
     )
-    rows = {"untrained nano": train_script.summary(untrained)}
+    rows = {"untrained nano": evaluate_lib.summary(untrained)}
     print(f"      untrained NDS {untrained['NDS']:.3f}  mAP {untrained['mAP']:.3f}", flush=True)
 
     print(f"[3/5] training nano (temporal) for {_STEPS.value} steps", flush=True)
-    result = train_script.train_and_evaluate(temporal, os.path.join(workdir, "temporal"))
+    result = loop.train_and_evaluate(temporal, os.path.join(workdir, "temporal"))
     rows["nano (temporal)"] = result["eval"]
     variables, _ = checkpoint_lib.load_variables(
         os.path.join(workdir, "temporal", "checkpoints"), temporal
     )
-    blanked, _, _ = train_script.evaluate_detections(
-        temporal, variables, train_script.blank_images(train_script.eval_frames(temporal))
+    blanked, _, _ = evaluate_lib.evaluate_detections(
+        temporal, variables, evaluate_lib.blank_images(evaluate_lib.eval_frames(temporal))
     )
-    rows["nano (temporal), cameras blanked"] = train_script.summary(blanked)
+    rows["nano (temporal), cameras blanked"] = evaluate_lib.summary(blanked)
 
     if _STATIC.value:
         print(f"[4/5] training nano-static (temporal=False) for {_STEPS.value} steps", flush=True)
-        result = train_script.train_and_evaluate(static, os.path.join(workdir, "static"))
+        result = loop.train_and_evaluate(static, os.path.join(workdir, "static"))
         rows["nano-static (temporal=False)"] = result["eval"]
     else:
         print("[4/5] (static model skipped: --demo_static trains it)", flush=True)
@@ -154,7 +147,7 @@ def main(argv):
     _figure(temporal, variables, os.path.join(workdir, "detections.png"))
     names = _mcap_scene_names(temporal)
     val_scene = sorted(splits.split_scene_names(temporal.data.root, "mcap", "val", names))[0]
-    mcap_result = predict_mcap(
+    mcap_result = predict_lib.predict_mcap(
         temporal,
         variables,
         os.path.join(temporal.data.root, "mcap", f"{val_scene}.mcap"),

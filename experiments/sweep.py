@@ -7,7 +7,7 @@ r"""Run the rows of a paper table and print ours next to the paper's numbers.
 
 A table file (experiments/configs/table_*.py) names its ROWS, the paper's numbers
 (PAPER) and `get_config("ROW,OPTIONS")`. Each row trains and evaluates in WORKDIR/ROW
-(`experiments.train.train_and_evaluate`: an interrupted row resumes from its last
+(`bevjax.loop.train_and_evaluate`: an interrupted row resumes from its last
 checkpoint; a finished row, one with eval_<steps>.json, is read back, not rerun).
 After every row WORKDIR/table.md and table.json are rewritten (atomically) with the
 rows done so far; rows still to run are marked pending, so a partial table never looks
@@ -26,15 +26,15 @@ from typing import Any
 import ml_collections
 from absl import app, flags
 
+from bevjax import constants, loop
+from bevjax import evaluate as evaluate_lib
 from bevjax.config import apply_overrides, parse_overrides
-from experiments import train as train_script
 
 _TABLE = flags.DEFINE_string("table", None, "Table config file (experiments/configs/table_*.py).")
 _ROWS = flags.DEFINE_list("rows", None, "Rows to run (default: all of the table's).")
 _OPTIONS = flags.DEFINE_list("options", [], "Options for every row, e.g. synthetic or tiny.")
 _SET = flags.DEFINE_multi_string("set", [], "KEY=VALUE config override for every row.")
-
-METRICS = ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
+_WORKDIR = flags.DEFINE_string("workdir", None, "One run directory per row goes here.")
 
 
 def load_table(path: str) -> ModuleType:
@@ -64,13 +64,13 @@ def finished_eval(config: ml_collections.ConfigDict, rundir: str) -> dict[str, f
     if not os.path.isfile(path):
         return None
     with open(path) as f:
-        return train_script.summary(json.load(f))
+        return evaluate_lib.summary(json.load(f))
 
 
 def markdown(table: ModuleType, results: Mapping[str, Mapping[str, float]], rows) -> str:
     """Ours next to the paper's for the metrics the paper reports (+ NDS, mAP)."""
     paper_keys = {k for numbers in table.PAPER.values() for k in numbers}
-    keys = [k for k in METRICS if k in paper_keys | {"NDS", "mAP"}]
+    keys = [k for k in constants.METRIC_KEYS if k in paper_keys | {"NDS", "mAP"}]
     caption = getattr(table, "CAPTION", table.__name__)
     done = sum(row in results for row in rows)
     lines = [
@@ -89,13 +89,6 @@ def markdown(table: ModuleType, results: Mapping[str, Mapping[str, float]], rows
     return "\n".join(lines) + "\n"
 
 
-def _write_atomically(path: str, text: str) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def run_sweep(
     table: ModuleType,
     workdir: str,
@@ -109,26 +102,30 @@ def run_sweep(
     unknown = [row for row in rows if row not in table.ROWS]
     if unknown:
         raise ValueError(f"rows {unknown} are not in the table (rows: {list(table.ROWS)})")
-    train_fn = train_fn or train_script.train_and_evaluate
+    train_fn = train_fn or loop.train_and_evaluate
     configs = {row: row_config(table, row, options, overrides or {}) for row in rows}
     os.makedirs(workdir, exist_ok=True)
     results: dict[str, dict[str, float]] = {}
     for row in rows:
         rundir = os.path.join(workdir, row)
         results[row] = finished_eval(configs[row], rundir) or train_fn(configs[row], rundir)["eval"]
-        _write_atomically(os.path.join(workdir, "table.md"), markdown(table, results, rows))
+        evaluate_lib.write_atomically(
+            os.path.join(workdir, "table.md"), markdown(table, results, rows)
+        )
         record = {"rows": rows, "options": list(options), "results": results}
-        _write_atomically(os.path.join(workdir, "table.json"), json.dumps(record, indent=1))
+        evaluate_lib.write_atomically(
+            os.path.join(workdir, "table.json"), json.dumps(record, indent=1)
+        )
     return results
 
 
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    workdir = train_script._WORKDIR.value  # --workdir (experiments.train's flag): one run per row
+    workdir = _WORKDIR.value
     if _TABLE.value is None or workdir is None:
         raise app.UsageError("--table and --workdir are required")
-    train_script.quiet_logs()
+    loop.quiet_logs()
     table = load_table(_TABLE.value)
     rows = _ROWS.value or list(table.ROWS)
     run_sweep(table, workdir, rows, _OPTIONS.value, parse_overrides(_SET.value))

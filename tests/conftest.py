@@ -2,7 +2,10 @@
 
 Eight fake CPU devices are made available before JAX initialises its backends so
 that sharding tests (jit + NamedSharding, pmap) run on any machine. Rank promotion
-raises, so implicit broadcasting between arrays of different rank is a bug here.
+raises, so implicit broadcasting between arrays of different rank is a bug here, and dtype
+promotion is strict: mixing two array dtypes (int32 + float32, bfloat16 * float32) needs an
+explicit astype. Python scalars still take the array's dtype within its kind (`bf16 * 0.5`
+stays bfloat16), but not across kinds (`int32_array * 0.5` raises).
 """
 
 import os
@@ -13,10 +16,13 @@ os.environ["XLA_FLAGS"] = (
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import mini  # noqa: E402
+import ml_collections  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 # Reuse compiled executables between test runs on the same machine (fast local loops).
 jax.config.update(
     "jax_compilation_cache_dir",
@@ -35,6 +41,14 @@ def rng() -> np.random.Generator:
 def key() -> jax.Array:
     """A fresh, seeded JAX PRNG key per test."""
     return jax.random.key(0)
+
+
+@pytest.fixture(scope="module")
+def mini_config() -> ml_collections.ConfigDict:
+    """`mini.mini_config()` (nano shrunk for model tests), built once per test module.
+    Module-scoped parameters and compiled functions are made from it, so do not mutate it:
+    build a variant with `mini.mini_config(**model_overrides)`."""
+    return mini.mini_config()
 
 
 @pytest.fixture(scope="session")

@@ -8,11 +8,11 @@ import shutil
 import numpy as np
 import pytest
 
-from bevjax import geometry
 from bevjax.data import common, mcap_io, splits, synthetic
 from bevjax.data.common import DataFormatError
 from bevjax.data.mcap_io import McapFormatError, McapSource
 from bevjax.data.nuscenes import NuScenesSource
+from bevjax.poses import make_transform, quat_to_matrix, yaw_of, yaw_to_quat
 
 VERSION = synthetic.SYNTHETIC_VERSION
 
@@ -102,9 +102,7 @@ def test_velocity_in_frames_is_centre_difference(dataset):
 
 def test_can_bus_from_poses_hand_case():
     def pose(x, y, yaw):
-        return geometry.make_transform(
-            geometry.quat_to_matrix(geometry.yaw_to_quat(yaw)), np.array([x, y, 0.0])
-        )
+        return make_transform(quat_to_matrix(yaw_to_quat(yaw)), np.array([x, y, 0.0]))
 
     poses = np.stack([pose(0, 0, 0), pose(1, 0, 0), pose(2, 1, 0.5), pose(9, 9, 0)])
     can = common.can_bus_vectors(poses, np.array([0.0, 0.5, 1.0, 0.0]), np.array([0, 0, 0, 1]))
@@ -112,9 +110,9 @@ def test_can_bus_from_poses_hand_case():
     np.testing.assert_allclose(can[3], 0)  # a new scene starts
     np.testing.assert_allclose(can[1, :7], [1, 0, 0, 1, 0, 0, 0], atol=1e-6)
     np.testing.assert_allclose(can[1, 13:16], [2, 0, 0], atol=1e-6)
-    R = geometry.quat_to_matrix(geometry.yaw_to_quat(0.5))
+    R = quat_to_matrix(yaw_to_quat(0.5))
     np.testing.assert_allclose(can[2, :3], R.T @ [1, 1, 0], atol=1e-6)
-    np.testing.assert_allclose(can[2, 3:7], geometry.yaw_to_quat(0.5), atol=1e-6)
+    np.testing.assert_allclose(can[2, 3:7], yaw_to_quat(0.5), atol=1e-6)
     np.testing.assert_allclose(can[2, 16:18], [0.5, math.degrees(0.5)], atol=1e-5)
     np.testing.assert_allclose(can[2, 12], 1.0, atol=1e-6)  # 0.5 rad in 0.5 s
     v1, v2 = np.array([2.0, 0, 0]), np.array([2.0, 2, 0])
@@ -123,9 +121,7 @@ def test_can_bus_from_poses_hand_case():
 
 def test_pose_interpolation_slerps():
     def pose(x, yaw):
-        return geometry.make_transform(
-            geometry.quat_to_matrix(geometry.yaw_to_quat(yaw)), np.array([x, 0.0, 0.0])
-        )
+        return make_transform(quat_to_matrix(yaw_to_quat(yaw)), np.array([x, 0.0, 0.0]))
 
     times = np.array([0, 100, 200], np.int64)
     poses = np.stack([pose(0, 0.0), pose(10, 1.0), pose(20, 3.0)])
@@ -298,7 +294,7 @@ def test_lower_case_topics_and_detection_writer(tmp_path):
         centre = global2bev @ np.append(b["translation"], 1.0)
         np.testing.assert_allclose(centre[:3], box[:3], atol=1e-4)
         np.testing.assert_allclose(b["size_wlh"], box[3:6], atol=1e-5)
-        yaw = common.yaw_of(global2bev[:3, :3] @ b["rotation"])
+        yaw = yaw_of(global2bev[:3, :3] @ b["rotation"])
         assert math.cos(yaw - box[6]) == pytest.approx(1.0, abs=1e-6)
     assert len(entity.texts) == 5 and entity.texts[0].text.startswith(common.CLASS_NAMES[labels[0]])
 

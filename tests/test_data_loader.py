@@ -1,5 +1,6 @@
 """Clip sampling, evaluation lanes, transforms and the grain loader (determinism, resume)."""
 
+import mini
 import numpy as np
 import pytest
 
@@ -136,16 +137,10 @@ def config(tmp_path_factory):
     synthetic.generate_synthetic(
         root, num_scenes=2, samples_per_scene=3, scale=0.1, seed=1, formats=("nuscenes",), workers=1
     )
-    c = get_config("nano")
-    c.data.root = root
-    c.data.resize_hw = (64, 112)
-    c.data.image_hw = (64, 128)
-    c.data.max_gt = 16
+    c = mini.loader_config(root)
     c.data.photometric = True
     c.data.flip_prob = 0.5
     c.data.random_scale = (0.9, 1.1)
-    c.train.batch_size = 2
-    c.train.clip_length = 3
     return c
 
 

@@ -6,15 +6,16 @@ import json
 import math
 import os
 
+import mini
 import numpy as np
 import pytest
 
-from bevjax import geometry
 from bevjax.config import get_config
 from bevjax.data import clips, common, loader, make_source, mcap_io, synthetic
 from bevjax.data import transforms as T
 from bevjax.data.mcap_io import McapSource
 from bevjax.data.nuscenes import NuScenesSource
+from bevjax.poses import quat_to_matrix, quat_to_yaw, yaw_to_quat
 
 VERSION = synthetic.SYNTHETIC_VERSION
 
@@ -43,7 +44,7 @@ def _lidar_ego_poses(root: str) -> dict[str, dict]:
 
 def _patch_angle_deg(q_wxyz) -> float:
     """The official patch angle from an independent path: rotate e_x by the matrix."""
-    v = geometry.quat_to_matrix(np.asarray(q_wxyz, np.float64)) @ np.array([1.0, 0.0, 0.0])
+    v = quat_to_matrix(np.asarray(q_wxyz, np.float64)) @ np.array([1.0, 0.0, 0.0])
     degrees = math.degrees(math.atan2(v[1], v[0]))
     return degrees + 360.0 if degrees < 0 else degrees
 
@@ -140,13 +141,13 @@ def test_mcap_reference_layout_matches_nuscenes(dataset):
 
 def test_quaternion_interpolation_keeps_samples_verbatim():
     times = np.array([0, 100, 200], np.int64)
-    q = np.stack([geometry.yaw_to_quat(y) for y in (0.0, 1.0, 3.0)])
+    q = np.stack([yaw_to_quat(y) for y in (0.0, 1.0, 3.0)])
     q[1] *= -1.0  # the other sign of the same rotation
     np.testing.assert_array_equal(mcap_io.interpolate_quaternion(times, q, 100), q[1])
     np.testing.assert_array_equal(mcap_io.interpolate_quaternion(times, q, -5), q[0])
     np.testing.assert_array_equal(mcap_io.interpolate_quaternion(times, q, 250), q[2])
     mid = mcap_io.interpolate_quaternion(times, q, 150)
-    assert geometry.quat_to_yaw(mid) == pytest.approx(2.0, abs=1e-9)
+    assert quat_to_yaw(mid) == pytest.approx(2.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("kind", ["synthetic", "mcap"])
@@ -165,19 +166,8 @@ def test_make_source_fills_the_layout_of_can_bus_mode(dataset, kind):
 
 
 # ------------------------------------------------------------------ loader
-def _loader_config(root: str):
-    c = get_config("nano")
-    c.data.root = root
-    c.data.resize_hw = (64, 112)
-    c.data.image_hw = (64, 128)
-    c.data.max_gt = 16
-    c.train.batch_size = 2
-    c.train.clip_length = 3
-    return c
-
-
 def test_flip_is_refused_with_the_reference_layout(dataset):
-    config = _loader_config(dataset)
+    config = mini.loader_config(dataset)
     config.model.can_bus_mode = "reference"
     config.data.flip_prob = 0.5
     source = make_source(config, None)
@@ -250,7 +240,7 @@ def test_reference_clips_cross_scenes_invalid_and_clamp_at_zero():
 
 
 def test_reference_sampling_keeps_the_batch_contract(dataset):
-    config = _loader_config(dataset)
+    config = mini.loader_config(dataset)
     source = make_source(config, None)
     bevjax_batch = next(
         iter(loader.make_train_loader(config, source, seed=1, shard_index=0, shard_count=1))
@@ -278,7 +268,7 @@ def test_reference_sampling_keeps_the_batch_contract(dataset):
 def test_host_applies_no_grid_mask(dataset):
     assert not hasattr(T, "grid_mask")
     assert "grid_mask" not in inspect.signature(loader.prepare_frame).parameters
-    config = _loader_config(dataset)
+    config = mini.loader_config(dataset)
     config.data.photometric = False
     config.data.grid_mask_prob = 1.0  # the old host key: no longer read
     config.train.grid_mask_prob = 1.0  # the device's keys: not the host's business

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from bevjax import geometry
 from bevjax.data import synthetic
 from bevjax.data import transforms as T
 from bevjax.data.nuscenes import NuScenesSource
+from bevjax.poses import box_corners, nuscenes_like_rig
 
 MAGENTA = (255.0, 0.0, 255.0)
 # One magenta cube along each camera's optical axis (ego frame of the first keyframe),
@@ -47,7 +47,7 @@ def probe_root(tmp_path_factory):
         ego_speed_range=(8.0, 8.0),
         jpeg_quality=100,
     )
-    rig = geometry.nuscenes_like_rig(0.2)
+    rig = nuscenes_like_rig(0.2)
     rays = synthetic.camera_rays(rig)
     scene = synthetic.make_scene(3, 0, config, objects=_probe_objects())
     renderer = synthetic.Renderer(scene.rig, rays)
@@ -76,7 +76,7 @@ def _check_projection(frame: dict, name: str, tolerance: float = 1.0) -> int:
     is s output pixels, so callers pass max(1, s).
     """
     boxes = frame["gt_boxes"].astype(np.float64)
-    corners = synthetic.box_corners(boxes[:, :3], boxes[:, 3:6], boxes[:, 6])  # [M, 8, 3]
+    corners = box_corners(boxes)  # [M, 8, 3]
     h, w = frame["images"].shape[1:3]
     checked = 0
     for cam in range(frame["images"].shape[0]):

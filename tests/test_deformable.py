@@ -2,6 +2,8 @@
 
 The reference follows grid_sample(bilinear, padding_mode='zeros', align_corners=False)
 written corner by corner; the op under test packs corners, levels and points into gathers.
+The benchmark's other gather layouts (experiments/benchmarks/ops.py) are
+held to the same reference, so their timings compare implementations of one function.
 """
 
 import math
@@ -13,7 +15,7 @@ import pytest
 from jax.test_util import check_grads
 
 from bevjax.ops import bilinear_sample, deformable, multi_scale_deformable_attention
-from bevjax.ops.deformable import IMPLS
+from experiments.benchmarks.ops import IMPLS, VARIANTS
 
 SHAPES = ((3, 4), (2, 5))  # two levels, H != W so a row/column mix-up shows
 BS, NQ, HEADS, POINTS, DH = 2, 5, 2, 3, 4
@@ -95,7 +97,7 @@ def inputs():
 
 @pytest.fixture(scope="module")
 def msda_jit():
-    return jax.jit(multi_scale_deformable_attention, static_argnums=(1,), static_argnames=("impl",))
+    return jax.jit(multi_scale_deformable_attention, static_argnums=(1,))
 
 
 # ---------------------------------------------------------------- bilinear_sample
@@ -161,9 +163,11 @@ def test_bilinear_sample_bad_shapes():
 
 
 @pytest.mark.parametrize("impl", IMPLS)
-def test_msda_matches_reference(inputs, msda_jit, impl):
+def test_msda_matches_reference(inputs, impl):
     value, locations, weights = inputs
-    got = np.asarray(msda_jit(value, SHAPES, locations, weights, impl=impl))
+    got = np.asarray(
+        jax.jit(VARIANTS[impl], static_argnums=(1,))(value, SHAPES, locations, weights)
+    )
     want = reference_msda(value, SHAPES, locations, weights)
     assert got.shape == (BS, NQ, HEADS * DH)
     np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
@@ -208,7 +212,7 @@ def small_chunks(monkeypatch):
 @pytest.mark.parametrize("impl", ["chunked", "chunked_remat"])
 def test_msda_small_chunks_match_reference(inputs, small_chunks, impl):
     value, locations, weights = inputs
-    got = multi_scale_deformable_attention(value, SHAPES, locations, weights, impl=impl)
+    got = VARIANTS[impl](value, SHAPES, locations, weights)
     want = reference_msda(value, SHAPES, locations, weights)
     np.testing.assert_allclose(np.asarray(got), want, atol=1e-5, rtol=0)
 
@@ -245,7 +249,7 @@ def test_msda_gradients(grad_inputs, impl, monkeypatch):
 
         @jax.jit
         def op(v, l, w):
-            return multi_scale_deformable_attention(v, shapes, l, w, impl=impl)
+            return VARIANTS[impl](v, shapes, l, w)
 
         assert op(*args).dtype == jnp.float64
         modes = ("rev", "fwd") if impl != "chunked" else ("rev",)  # custom_vjp: reverse only
@@ -257,13 +261,14 @@ def test_chunked_vjp_matches_autodiff(inputs, small_chunks):
     value, locations, weights = inputs
     cotangent = np.random.default_rng(4).normal(size=(BS, NQ, HEADS * DH)).astype(np.float32)
 
-    def pullback(impl):
+    def pullback(msda):
         def op(v, l, w):
-            return multi_scale_deformable_attention(v, SHAPES, l, w, impl=impl)
+            return msda(v, SHAPES, l, w)
 
         return jax.jit(lambda *a: jax.vjp(op, *a)[1](cotangent))(value, locations, weights)
 
-    for got, want in zip(pullback("chunked"), pullback("packed_vmap"), strict=True):
+    got_grads = pullback(multi_scale_deformable_attention)
+    for got, want in zip(got_grads, pullback(VARIANTS["packed_vmap"]), strict=True):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5, rtol=1e-5)
 
 
@@ -282,5 +287,3 @@ def test_msda_bad_shapes(inputs):
         op(value, SHAPES, locations, weights[..., :-1])
     with pytest.raises(ValueError, match="spatial_shapes"):
         op(value, ((3, 4),), locations, weights)
-    with pytest.raises(ValueError, match="impl"):
-        op(value, SHAPES, locations, weights, impl="nope")

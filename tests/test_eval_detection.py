@@ -13,8 +13,8 @@ import os
 import numpy as np
 import pytest
 
-from bevjax import geometry
 from bevjax.eval import detection as det
+from bevjax.poses import make_transform, quat_to_matrix
 
 NAMES = det.CLASS_NAMES
 ATTRS_OF_CLASS = {
@@ -529,10 +529,8 @@ def test_errors_name_sample_and_field():
 # --------------------------------------------------- model output <-> results
 def random_pose(rng):
     yaw, tilt = rng.uniform(-math.pi, math.pi), rng.normal(0, 0.02, 2)
-    rot = geometry.quat_to_matrix(
-        np.array([math.cos(yaw / 2), tilt[0], tilt[1], math.sin(yaw / 2)])
-    )
-    return geometry.make_transform(rot, rng.uniform(-1000, 1000, 3))
+    rot = quat_to_matrix(np.array([math.cos(yaw / 2), tilt[0], tilt[1], math.sin(yaw / 2)]))
+    return make_transform(rot, rng.uniform(-1000, 1000, 3))
 
 
 def test_to_result_json_maps_to_global_frame():
@@ -555,7 +553,7 @@ def test_to_result_json_maps_to_global_frame():
             np.testing.assert_allclose(out["translation"], centre[:3], atol=1e-9)
             # The box length axis in the world equals the rotated BEV length axis.
             axis_bev = np.array([math.cos(boxes[b, k, 6]), math.sin(boxes[b, k, 6]), 0.0])
-            axis_world = geometry.quat_to_matrix(np.array(out["rotation"]))[:, 0]
+            axis_world = quat_to_matrix(np.array(out["rotation"]))[:, 0]
             np.testing.assert_allclose(axis_world, bev2global[b, :3, :3] @ axis_bev, atol=1e-9)
             v = bev2global[b, :3, :3] @ np.r_[boxes[b, k, 7:9], 0.0]
             np.testing.assert_allclose(out["velocity"], v[:2], atol=1e-9)

@@ -6,9 +6,17 @@ import numpy as np
 import pytest
 import shapely
 
-from bevjax import geometry
+from bevjax.constants import SEG_CLASSES
 from bevjax.eval import detection as det
 from bevjax.eval import robustness, segmentation, visibility, waymo
+from bevjax.poses import (
+    bev_corners,
+    make_transform,
+    nuscenes_like_rig,
+    quat_to_matrix,
+    quat_to_yaw,
+    yaw_to_quat,
+)
 
 
 # ---------------------------------------------------------------- segmentation
@@ -22,14 +30,12 @@ def test_bev_iou_accumulates_counts_over_batches():
     metric.update(probs[:2], gt[:2])
     metric.update(probs[2:], gt[2:])
     result = metric.compute()
-    for c, name in enumerate(segmentation.SEG_CLASSES[:4]):
+    for c, name in enumerate(SEG_CLASSES[:4]):
         pred = probs[:, c] >= 0.5
         expected = np.logical_and(pred, gt[:, c]).sum() / np.logical_or(pred, gt[:, c]).sum()
         assert result[name] == pytest.approx(expected, abs=1e-12)
     assert math.isnan(result["ped_crossing"])
-    assert result["mIoU"] == pytest.approx(
-        np.mean([result[n] for n in segmentation.SEG_CLASSES[:4]])
-    )
+    assert result["mIoU"] == pytest.approx(np.mean([result[n] for n in SEG_CLASSES[:4]]))
     # Logits give the same answer.
     logits = segmentation.BEVIoU(from_logits=True)
     logits.update(np.log(probs / (1 - probs)), gt)
@@ -92,7 +98,7 @@ def test_recall_by_visibility_hand_case():
 
 # ------------------------------------------------------------------ robustness
 def _rig():
-    rig = geometry.nuscenes_like_rig(0.5)
+    rig = nuscenes_like_rig(0.5)
     return rig["ego2img"], rig["K"]
 
 
@@ -144,7 +150,7 @@ def test_perturbation_moves_the_camera_by_the_sampled_noise():
 
 # ----------------------------------------------------------------------- waymo
 def _shapely_iou(a, b):
-    pa, pb = (shapely.Polygon(waymo.bev_corners(x[None])[0]) for x in (a, b))
+    pa, pb = (shapely.Polygon(bev_corners(x[None])[0]) for x in (a, b))
     low = max(a[2] - a[5] / 2, b[2] - b[5] / 2)
     high = min(a[2] + a[5] / 2, b[2] + b[5] / 2)
     inter = pa.intersection(pb).area * max(high - low, 0.0)
@@ -195,14 +201,12 @@ def test_waymo_ap_and_aph_hand_cases():
     assert result["AP@0.5"] == pytest.approx(0.5) and result["AP@0.7"] == 0.0
 
 
-# ------------------------------------------------------- experiments/evaluate.py
+# ------------------------------------------------------- bevjax/evaluate.py --
 def _frames(rng, num=3):
     frames = []
     for f in range(num):
         yaw = rng.uniform(-math.pi, math.pi)
-        pose = geometry.make_transform(
-            geometry.quat_to_matrix(geometry.yaw_to_quat(yaw)), rng.uniform(-500, 500, 3)
-        )
+        pose = make_transform(quat_to_matrix(yaw_to_quat(yaw)), rng.uniform(-500, 500, 3))
         boxes = np.concatenate(
             [
                 rng.uniform(-25, 25, (22, 3)),
@@ -229,11 +233,11 @@ def _frames(rng, num=3):
 
 
 def test_gt_from_frames_and_result_file_evaluation(tmp_path):
-    from experiments import evaluate as evaluate_cli
+    from bevjax import evaluate as evaluate_lib
 
     rng = np.random.default_rng(0)
     frames = _frames(rng)
-    gt, ego = evaluate_cli.gt_from_frames(frames)
+    gt, ego = evaluate_lib.gt_from_frames(frames)
     assert [len(gt[f"tok{i}"]) for i in range(3)] == [20, 20, 20]  # padding dropped
     assert gt["tok0"][0]["num_pts"] == 5 and 1 <= gt["tok0"][0]["visibility"] <= 4
     results = {}
@@ -246,7 +250,7 @@ def test_gt_from_frames_and_result_file_evaluation(tmp_path):
         results.update(det.to_result_json(dets, frame["bev2global"], frame["sample_token"]))
     det.save_gt_json(tmp_path / "gt.json", gt, ego)
     det.save_results(tmp_path / "results.json", results)
-    metrics, extra = evaluate_cli.evaluate_result_file(
+    metrics, extra = evaluate_lib.evaluate_result_file(
         str(tmp_path / "results.json"), str(tmp_path / "gt.json"), "", None, True
     )
     assert metrics["mAP"] == pytest.approx(1.0, abs=1e-9)
@@ -255,7 +259,7 @@ def test_gt_from_frames_and_result_file_evaluation(tmp_path):
     assert (
         all(r == 1.0 for r in recalls if not math.isnan(r)) and sum(r == 1.0 for r in recalls) >= 2
     )
-    evaluate_cli.write_report(metrics, str(tmp_path / "out"), extra)
+    evaluate_lib.write_report(metrics, str(tmp_path / "out"), extra)
     written = (tmp_path / "out" / "metrics.json").read_text()
     assert "NaN" not in written and '"mAP"' in written
     assert "| car |" in (tmp_path / "out" / "metrics.md").read_text()
@@ -263,7 +267,7 @@ def test_gt_from_frames_and_result_file_evaluation(tmp_path):
     results["stranger"] = []
     det.save_results(tmp_path / "results.json", results)
     with pytest.raises(ValueError, match="'stranger'"):
-        evaluate_cli.evaluate_result_file(
+        evaluate_lib.evaluate_result_file(
             str(tmp_path / "results.json"), str(tmp_path / "gt.json"), "", None, False
         )
 
@@ -273,14 +277,14 @@ def test_gt_from_a_nuscenes_root_matches_its_annotation_table(tmp_path):
     global boxes of sample_annotation.json (up to the float32 of gt_boxes)."""
     import json
 
+    from bevjax import evaluate as evaluate_lib
     from bevjax.data.synthetic import generate_synthetic
-    from experiments import evaluate as evaluate_cli
 
     root = str(tmp_path / "syn")
     generate_synthetic(
         root, num_scenes=1, samples_per_scene=3, scale=0.1, formats=("nuscenes",), workers=1
     )
-    gt, ego = evaluate_cli.load_gt(root, "v1.0-synthetic", None)
+    gt, ego = evaluate_lib.load_gt(root, "v1.0-synthetic", None)
     with open(f"{root}/v1.0-synthetic/sample_annotation.json") as f:
         table = json.load(f)
     with open(f"{root}/v1.0-synthetic/attribute.json") as f:
@@ -292,9 +296,7 @@ def test_gt_from_a_nuscenes_root_matches_its_annotation_table(tmp_path):
         box = boxes[int(np.argmin(gap))]
         assert min(gap) < 1e-3
         np.testing.assert_allclose(box["size"], ann["size"], atol=1e-5)
-        dyaw = geometry.quat_to_yaw(np.array(box["rotation"])) - geometry.quat_to_yaw(
-            np.array(ann["rotation"])
-        )
+        dyaw = quat_to_yaw(np.array(box["rotation"])) - quat_to_yaw(np.array(ann["rotation"]))
         assert abs(math.remainder(dyaw, 2 * math.pi)) < 1e-5
         assert box["num_pts"] == ann["num_lidar_pts"] + ann["num_radar_pts"]
         assert box["visibility"] == int(ann["visibility_token"])

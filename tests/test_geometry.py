@@ -1,9 +1,8 @@
-"""Tests of bevjax.geometry: grid, projection, camera models, history warp, box code, poses.
+"""Tests of bevjax.geometry: grid, projection, camera models, history warp, box code.
 
 References used: hand-computed cases, OpenCV (`cv2.projectPoints`, `cv2.fisheye.projectPoints`)
 for the forward camera models, `scipy.ndimage.map_coordinates` ('grid-constant' = zero
-padding) with float64 numpy poses for the BEV warp, and `scipy.spatial.transform.Rotation`
-for quaternions.
+padding) with float64 numpy poses for the BEV warp.
 
 Precision: pixel coordinates near 1000 px have a float32 spacing of 6e-5 px, so the 1e-6 px
 round trips of the camera models run under `jax.enable_x64(True)` with float64 inputs (the
@@ -24,6 +23,8 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from bevjax import geometry as g
+from bevjax import poses
+from bevjax.constants import PC_RANGE
 
 # A camera with realistic distortion per model (1600 x 900, like nuScenes).
 K_TEST = np.array([[1266.0, 0.3, 816.0], [0.0, 1262.0, 491.0], [0.0, 0.0, 1.0]])
@@ -50,7 +51,7 @@ def pixel_grid(step: int = 50) -> np.ndarray:
 def pose(yaw: float = 0.0, t=(0.0, 0.0, 0.0), roll: float = 0.0, pitch: float = 0.0):
     """[4, 4] float64 rigid transform (extrinsic z-y-x Euler: yaw, pitch, roll)."""
     R = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
-    return g.make_transform(R, t)
+    return poses.make_transform(R, t)
 
 
 # ---------------------------------------------------------------------- BEV grid
@@ -81,8 +82,8 @@ def test_pillar_points_spec_heights():
 def simple_lidar2img() -> np.ndarray:
     """Camera at the BEV origin looking along +x (pinhole, f = 100, principal (50, 40))."""
     K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 40.0], [0.0, 0.0, 1.0]])
-    cam2bev = g.make_transform(g.horizontal_camera_rotation(0.0), [0.0, 0.0, 0.0])
-    return g.lidar2img_from_calibration(K, cam2bev)[None]
+    cam2bev = poses.make_transform(poses.horizontal_camera_rotation(0.0), [0.0, 0.0, 0.0])
+    return poses.lidar2img_from_calibration(K, cam2bev)[None]
 
 
 def test_projection_hand_cases():
@@ -107,7 +108,7 @@ def test_projection_hand_cases():
 
 
 def test_projection_matches_numpy_reference(rng):
-    rig = g.nuscenes_like_rig(0.5)
+    rig = poses.nuscenes_like_rig(0.5)
     points = rng.uniform([-60, -60, -5], [60, 60, 3], (400, 3))
     uv, valid = project_to_cameras(points, rig["ego2img"], rig["image_hw"])
     homog = np.concatenate([points, np.ones((400, 1))], axis=-1)
@@ -121,7 +122,7 @@ def test_projection_matches_numpy_reference(rng):
 
 
 def test_ring_at_ten_metres_seen_by_one_or_two_cameras():
-    rig = g.nuscenes_like_rig(1.0)
+    rig = poses.nuscenes_like_rig(1.0)
     assert rig["image_hw"] == (900, 1600)
     azimuth = np.radians(np.arange(360.0))
     ring = np.stack([10 * np.cos(azimuth), 10 * np.sin(azimuth), np.full(360, 1.5)], axis=-1)
@@ -133,7 +134,7 @@ def test_ring_at_ten_metres_seen_by_one_or_two_cameras():
     assert 6 <= (hits == 2).sum() <= 90
     # Hand check from the table: a camera at (cx, cy) with yaw psi and focal f sees a point
     # whose bearing from the camera is within atan(800 / f) of psi (at camera height).
-    for cam, (name, yaw_deg, position, focal) in enumerate(g._NUSCENES_LIKE_CAMERAS):
+    for cam, (name, yaw_deg, position, focal) in enumerate(poses._NUSCENES_LIKE_CAMERAS):
         bearing = np.arctan2(ring[:, 1] - position[1], ring[:, 0] - position[0])
         off_axis = np.angle(np.exp(1j * (bearing - np.radians(yaw_deg))))
         expected = np.abs(np.tan(off_axis)) < 800 / focal
@@ -145,7 +146,7 @@ def test_ring_at_ten_metres_seen_by_one_or_two_cameras():
 
 
 def test_projection_nan_and_bf16():
-    rig = g.nuscenes_like_rig(0.5)
+    rig = poses.nuscenes_like_rig(0.5)
     points = np.array([[10.0, 0.0, 1.0], [np.nan, 0.0, 1.0], [0.0, 10.0, 1.0]])
     lidar2img = rig["ego2img"].copy()
     lidar2img[2, 0, 0] = np.nan  # one broken camera
@@ -169,7 +170,7 @@ def test_projection_nan_and_bf16():
 
 
 def test_projection_vmaps_over_a_batch(rng):
-    rig = g.nuscenes_like_rig(0.5)
+    rig = poses.nuscenes_like_rig(0.5)
     points = rng.uniform(-20, 20, (2, 30, 3))
     lidar2img = np.stack([rig["ego2img"], scale_all(rig["ego2img"], 0.5)])
     fn = jax.vmap(functools.partial(g.project_to_cameras, image_hw=rig["image_hw"]))
@@ -181,7 +182,7 @@ def test_projection_vmaps_over_a_batch(rng):
 
 
 def scale_all(lidar2img, s):
-    return g.scale_lidar2img(lidar2img, s, s)
+    return poses.scale_lidar2img(lidar2img, s, s)
 
 
 def test_projection_shape_errors():
@@ -378,7 +379,7 @@ def test_align_history_identity_is_exact(rng):
     world = pose(0.7, (1843.25, -912.5, 3.0))
     for bev_hw in ((8, 16), (5, 7)):
         prev = rng.normal(size=(bev_hw[0] * bev_hw[1], 3)).astype(np.float32)
-        out = align_history(prev, world, world, bev_hw=bev_hw, pc_range=g.PC_RANGE)
+        out = align_history(prev, world, world, bev_hw=bev_hw, pc_range=PC_RANGE)
         if bev_hw == (8, 16):  # power-of-two grid: cell centres are exact in binary
             np.testing.assert_array_equal(out, prev)
         else:
@@ -387,7 +388,7 @@ def test_align_history_identity_is_exact(rng):
 
 @pytest.mark.parametrize(
     "bev_hw, pc_range",
-    [((6, 6), g.PC_RANGE), ((4, 7), (-10.0, -6.0, -5.0, 18.0, 10.0, 3.0))],  # 4 x 4 m cells
+    [((6, 6), PC_RANGE), ((4, 7), (-10.0, -6.0, -5.0, 18.0, 10.0, 3.0))],  # 4 x 4 m cells
 )
 def test_align_history_one_cell_translation(bev_hw, pc_range, rng):
     """Ego moves one cell along +x (then +y): aligned[r, c] = prev[r, c + 1] (prev[r + 1, c]).
@@ -422,7 +423,7 @@ def test_align_history_ninety_degree_yaw_is_rot90(rng):
     start = pose(-1.1, (250.0, 40.0, 0.0))
     for sign, k in ((1, 1), (-1, -1)):
         turned = start @ pose(sign * math.pi / 2)
-        out = np.asarray(align_history(prev, start, turned, bev_hw=(n, n), pc_range=g.PC_RANGE))
+        out = np.asarray(align_history(prev, start, turned, bev_hw=(n, n), pc_range=PC_RANGE))
         np.testing.assert_allclose(
             out.reshape(n, n, 3), np.rot90(prev_grid, k=k, axes=(0, 1)), atol=1e-5
         )
@@ -454,7 +455,7 @@ def test_align_history_vmaps_and_keeps_dtype(rng):
     out = fn(prev, prev2global.astype(np.float32), cur2global.astype(np.float32))
     for b in range(2):
         single = align_history(
-            prev[b], prev2global[b], cur2global[b], bev_hw=bev_hw, pc_range=g.PC_RANGE
+            prev[b], prev2global[b], cur2global[b], bev_hw=bev_hw, pc_range=PC_RANGE
         )
         np.testing.assert_allclose(out[b], single, atol=1e-6)
     bf16 = g.align_history(jnp.asarray(prev[0], jnp.bfloat16), np.eye(4), np.eye(4), bev_hw)
@@ -507,52 +508,3 @@ def test_box_code_shape_errors():
         g.encode_boxes(np.zeros((4, 7)))
     with pytest.raises(ValueError, match=r"code must have shape \[..., 10\]"):
         g.decode_boxes(np.zeros((4, 9)))
-
-
-# ------------------------------------------------------------ host pose helpers
-def test_quaternions_against_scipy(rng):
-    q = rng.normal(size=(64, 4))
-    # Include the awkward cases: 180-degree turns about each axis and the identity.
-    q[:4] = [[0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [1, 0, 0, 0]]
-    R = g.quat_to_matrix(q)
-    q_unit = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    scipy_R = Rotation.from_quat(q_unit[:, [1, 2, 3, 0]]).as_matrix()  # scipy is xyzw
-    np.testing.assert_allclose(R, scipy_R, atol=1e-12)
-    back = g.matrix_to_quat(R)
-    assert np.all(back[:, 0] >= 0)
-    same_rotation = np.abs(np.sum(back * q_unit, axis=-1))  # q and -q are one rotation
-    np.testing.assert_allclose(same_rotation, 1.0, atol=1e-12)
-    assert g.quat_to_matrix([1.0, 0.0, 0.0, 0.0]).shape == (3, 3)
-
-
-def test_yaw_transforms_and_calibration():
-    for yaw in (-3.0, -0.5, 0.0, 1.2, math.pi):
-        assert math.isclose(g.quat_to_yaw(g.yaw_to_quat(yaw)), yaw, abs_tol=1e-12)
-    np.testing.assert_allclose(g.quat_to_yaw(g.yaw_to_quat(np.array([0.1, 2.0]))), [0.1, 2.0])
-    T = pose(0.4, (10.0, -3.0, 2.0), roll=0.2, pitch=-0.1)
-    np.testing.assert_allclose(g.invert_transform(T), np.linalg.inv(T), atol=1e-12)
-    np.testing.assert_allclose(
-        g.invert_transform(np.stack([T, T]))[1], np.linalg.inv(T), atol=1e-12
-    )
-
-    rig = g.nuscenes_like_rig(0.5)
-    assert rig["image_hw"] == (450, 800) and len(rig["names"]) == 6
-    for cam, (_, yaw_deg, position, _) in enumerate(g._NUSCENES_LIKE_CAMERAS):
-        R = rig["cam2ego"][cam, :3, :3]
-        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
-        assert np.isclose(np.linalg.det(R), 1.0)
-        yaw = math.radians(yaw_deg)
-        np.testing.assert_allclose(R[:, 2], [math.cos(yaw), math.sin(yaw), 0], atol=1e-12)
-        np.testing.assert_allclose(R[:, 1], [0, 0, -1], atol=1e-12)  # image y points down
-        # 10 m along the optical axis from the camera -> the (scaled) principal point.
-        target = np.append(np.asarray(position) + 10 * R[:, 2], 1.0)
-        pix = rig["ego2img"][cam] @ target
-        np.testing.assert_allclose(pix[:2] / pix[2], [400.0, 240.0], atol=1e-9)
-    full = g.nuscenes_like_rig(1.0)
-    np.testing.assert_allclose(
-        g.scale_lidar2img(full["ego2img"], 0.5, 0.5), rig["ego2img"], atol=1e-9
-    )
-    with pytest.raises(ValueError, match=r"cam2bev must have shape \[..., 4, 4\]"):
-        g.lidar2img_from_calibration(np.eye(3), np.eye(3))
-    with pytest.raises(ValueError, match=r"q must have shape \[..., 4\]"):
-        g.quat_to_matrix(np.zeros(3))

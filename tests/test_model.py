@@ -11,31 +11,15 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import mini
 import numpy as np
 import pytest
 
-from bevjax import geometry
-from bevjax.config import get_config
 from bevjax.model import BEVState, encode_clip, frame_step, init_state
+from bevjax.poses import make_transform, nuscenes_like_rig
 from bevjax.predict import init_params
 
-IMAGE_HW = (32, 56)
-
-
-def micro_config(**overrides):
-    """nano shrunk further: 10x10 BEV, 6 cameras of 32x56, 2 encoder + 1 decoder layers."""
-    config = get_config("nano")
-    m = config.model
-    m.bev_hw = (10, 10)
-    m.image_hw = IMAGE_HW
-    m.cnn_widths = (8, 16, 32)
-    m.embed_dims, m.num_heads, m.ffn_dims = 32, 2, 64
-    m.num_encoder_layers, m.num_decoder_layers = 2, 1
-    m.num_queries, m.max_detections = 20, 50
-    m.sca_capacity = 40
-    for key, value in overrides.items():
-        setattr(m, key, value)
-    return config
+IMAGE_HW = mini.IMAGE_HW
 
 
 def yaw_rotation(yaw):
@@ -45,7 +29,7 @@ def yaw_rotation(yaw):
 
 def rig_lidar2img(yaw_offset=0.0):
     """[6, 4, 4] the nuScenes-like rig at 56 px wide, optionally turned about z."""
-    rig = geometry.nuscenes_like_rig(IMAGE_HW[1] / 1600)
+    rig = nuscenes_like_rig(IMAGE_HW[1] / 1600)
     turn = np.eye(4)
     turn[:3, :3] = yaw_rotation(yaw_offset).T  # BEV -> rotated-rig frame
     return (rig["ego2img"] @ turn).astype(np.float32)
@@ -59,7 +43,7 @@ def make_clip(rng, batch, frames, yaw_offsets=None, scene_ids=None):
         for t in range(frames):
             yaw = 0.3 * b + 0.05 * t
             position = [100.0 * b + 1.5 * t, 20.0 + 0.1 * t * t, 0.0]
-            poses[b, t] = geometry.make_transform(yaw_rotation(yaw), position)
+            poses[b, t] = make_transform(yaw_rotation(yaw), position)
     clip = {
         "images": rng.integers(0, 256, (batch, frames, 6, *IMAGE_HW, 3), dtype=np.uint8),
         "lidar2img": np.stack(
@@ -116,7 +100,7 @@ def assert_trees_close(a, b, atol=1e-5, rtol=1e-5):
 
 @pytest.fixture(scope="module")
 def config():
-    return micro_config()
+    return mini.mini_config()
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +157,7 @@ def test_bevformer_s_output_does_not_depend_on_state(config, variables, step):
     clip = make_clip(rng, batch=2, frames=1)
     frame = frame_at(clip, 0)
     history = random_state(config, rng, 2, clip=clip)
-    static_step = jax.jit(functools.partial(frame_step, config=micro_config(temporal=False)))
+    static_step = jax.jit(functools.partial(frame_step, config=mini.mini_config(temporal=False)))
     with_history, _ = static_step(variables, history, frame)
     without, _ = static_step(variables, init_state(config, 2), frame)
     assert_trees_close(outputs_of_interest(with_history), outputs_of_interest(without))
@@ -216,7 +200,7 @@ def test_moving_the_whole_world_leaves_outputs_unchanged(config, variables, step
     angle = 2.1  # an arbitrary SE(3): rotation about a tilted axis and a large shift
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-    world = geometry.make_transform(rotation, [350.0, -120.0, 15.0])
+    world = make_transform(rotation, [350.0, -120.0, 15.0])
     moved = dict(clip)
     moved["bev2global"] = (world @ clip["bev2global"].astype(np.float64)).astype(np.float32)
 
@@ -282,7 +266,7 @@ def test_gradients_reach_only_the_last_frame_and_every_parameter(config, variabl
 
 def test_training_memory_does_not_grow_with_clip_length():
     """History frames are forward-only: XLA plans the same temporaries for T = 2 and 6."""
-    config = micro_config(num_encoder_layers=1)  # compile-only test: keep the graph small
+    config = mini.mini_config(num_encoder_layers=1)  # compile-only test: keep the graph small
     abstract = jax.eval_shape(lambda key: init_params(config, key), jax.random.key(0))
     planned = []
     for frames in (2, 6):
@@ -319,7 +303,7 @@ def test_can_bus_mode_and_align_history_switches(config, variables, step):
     # Paper ablation A: without alignment the history is used as stored. With no ego
     # motion between the frames the exact warp is the identity, so both agree.
     unaligned_step = jax.jit(
-        functools.partial(frame_step, config=micro_config(align_history=False))
+        functools.partial(frame_step, config=mini.mini_config(align_history=False))
     )
     still = state.replace(bev2global=jnp.asarray(frame["bev2global"]))
     np.testing.assert_allclose(

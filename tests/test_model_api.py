@@ -1,13 +1,15 @@
 """The public model API: predict (validation, vmap, scan), decode, parameter counts and
 labels of the paper presets, and output shapes of every ablation variant."""
 
+import contextlib
 import functools
 
 import jax
 import jax.numpy as jnp
+import mini
 import numpy as np
 import pytest
-from test_model import frame_at, make_clip, micro_config
+from test_model import frame_at, make_clip
 
 import bevjax
 from bevjax.config import get_config
@@ -20,6 +22,15 @@ def param_count(tree):
     return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
 
 
+def promotion_for(config):
+    """Standard dtype promotion for bfloat16 compute, else the suite's strict one (conftest).
+    flax's LayerNorm / GroupNorm with dtype=bfloat16 take their statistics in
+    jnp.promote_types(bfloat16, float32), which strict promotion refuses."""
+    if config.model.dtype == "bfloat16":
+        return jax.numpy_dtype_promotion("standard")
+    return contextlib.nullcontext()
+
+
 @functools.cache
 def abstract_variables(preset):
     config = get_config(preset)
@@ -27,18 +38,13 @@ def abstract_variables(preset):
 
 
 @pytest.fixture(scope="module")
-def config():
-    return micro_config()
+def variables(mini_config):
+    return init_params(mini_config, jax.random.key(0))
 
 
 @pytest.fixture(scope="module")
-def variables(config):
-    return init_params(config, jax.random.key(0))
-
-
-@pytest.fixture(scope="module")
-def predict(config):
-    return make_predict_fn(config)
+def predict(mini_config):
+    return make_predict_fn(mini_config)
 
 
 def test_tiny_small_base_parameter_counts():
@@ -81,9 +87,9 @@ def test_param_labels_freeze_stem_stage_one_and_every_batchnorm():
     assert set(jax.tree.leaves(nano["image_backbone"])) == {"backbone"}
 
 
-def test_predict_returns_the_detection_contract(config, variables, predict):
+def test_predict_returns_the_detection_contract(mini_config, variables, predict):
     clip = make_clip(np.random.default_rng(0), batch=2, frames=1)
-    detections, state = predict(variables, init_state(config, 2), frame_at(clip, 0))
+    detections, state = predict(variables, init_state(mini_config, 2), frame_at(clip, 0))
     assert detections["boxes"].shape == (2, 50, 9)
     assert detections["scores"].shape == (2, 50)
     assert detections["labels"].shape == (2, 50) and detections["labels"].dtype == jnp.int32
@@ -93,16 +99,16 @@ def test_predict_returns_the_detection_contract(config, variables, predict):
     assert ((np.asarray(detections["labels"]) >= 0) & (np.asarray(detections["labels"]) < 10)).all()
     assert bool(state.valid.all()) and state.bev.dtype == jnp.float32
     # Same as decoding frame_step's last decoder layer.
-    outputs, _ = jax.jit(functools.partial(frame_step, config=config))(
-        variables, init_state(config, 2), frame_at(clip, 0)
+    outputs, _ = jax.jit(functools.partial(frame_step, config=mini_config))(
+        variables, init_state(mini_config, 2), frame_at(clip, 0)
     )
     expected = decode_detections(outputs["cls_logits"][-1], outputs["box_code"][-1], 50)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), detections, expected)
 
 
-def test_predict_validates_before_tracing(config, predict):
+def test_predict_validates_before_tracing(mini_config, predict):
     frame = frame_at(make_clip(np.random.default_rng(1), batch=1, frames=1), 0)
-    state = init_state(config, 1)
+    state = init_state(mini_config, 1)
     with pytest.raises(KeyError, match="lidar2img"):
         predict(None, state, {k: v for k, v in frame.items() if k != "lidar2img"})
     with pytest.raises(ValueError, match=r"frame\['images'\] must have shape \[1, 6, 32, 56, 3\]"):
@@ -114,18 +120,18 @@ def test_predict_validates_before_tracing(config, predict):
     with pytest.raises(ValueError, match=r"frame\['can_bus'\] must have shape \[1, 18\]"):
         predict(None, state, {**frame, "can_bus": frame["can_bus"][:, :9]})
     with pytest.raises(ValueError, match=r"state.bev must have shape"):
-        predict(None, init_state(config, 2), frame)
+        predict(None, init_state(mini_config, 2), frame)
     with pytest.raises(ValueError, match="batched"):
         predict(None, state, {**frame, "images": frame["images"][0]})
 
 
-def test_predict_under_vmap_and_inside_scan(config, variables, predict):
+def test_predict_under_vmap_and_inside_scan(mini_config, variables, predict):
     rng = np.random.default_rng(2)
     clips = [make_clip(rng, batch=1, frames=2) for _ in range(2)]
     # Reference: each stream, frame by frame, through the plain API.
     expected = []
     for clip in clips:
-        state = init_state(config, 1)
+        state = init_state(mini_config, 1)
         for t in range(2):
             detections, state = predict(variables, state, frame_at(clip, t))
         expected.append(detections)
@@ -133,7 +139,7 @@ def test_predict_under_vmap_and_inside_scan(config, variables, predict):
     # Streams under vmap (leading stream axis), frames inside a caller's lax.scan.
     streams = jax.tree.map(lambda *xs: jnp.stack(xs), *[{**c} for c in clips])
     frames = jax.tree.map(lambda x: jnp.moveaxis(x, 2, 0), streams)  # [T, S, B, ...]
-    states = jax.tree.map(lambda x: jnp.stack([x, x]), init_state(config, 1))
+    states = jax.tree.map(lambda x: jnp.stack([x, x]), init_state(mini_config, 1))
 
     @jax.jit
     def run(frames, states):
@@ -174,16 +180,17 @@ def test_predict_under_vmap_and_inside_scan(config, variables, predict):
     ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()) or "default",
 )
 def test_output_shapes_of_every_ablation_variant(overrides):
-    config = micro_config(**overrides)
+    config = mini.mini_config(**overrides)
     clip = make_clip(np.random.default_rng(3), batch=2, frames=3)
-    abstract = jax.eval_shape(lambda key: init_params(config, key), jax.random.key(0))
+    with promotion_for(config):
+        abstract = jax.eval_shape(lambda key: init_params(config, key), jax.random.key(0))
+        outputs, state = jax.eval_shape(
+            functools.partial(encode_clip, config=config, rng=jax.random.key(1)),
+            abstract,
+            clip,
+            init_state(config, 2),
+        )
     assert {x.dtype for x in jax.tree.leaves(abstract["params"])} == {np.dtype("float32")}
-    outputs, state = jax.eval_shape(
-        functools.partial(encode_clip, config=config, rng=jax.random.key(1)),
-        abstract,
-        clip,
-        init_state(config, 2),
-    )
     assert outputs["cls_logits"].shape == (1, 2, 20, 10)
     assert outputs["box_code"].shape == (1, 2, 20, 10)
     assert outputs["cls_logits"].dtype == jnp.float32
@@ -191,14 +198,15 @@ def test_output_shapes_of_every_ablation_variant(overrides):
     assert outputs["diagnostics"]["sca_overflow"].shape == (2,)
 
 
-def test_bfloat16_compute_runs_and_stays_close(config, variables):
+def test_bfloat16_compute_runs_and_stays_close(mini_config, variables):
     clip = make_clip(np.random.default_rng(4), batch=1, frames=1)
-    bf16 = micro_config(dtype="bfloat16")
-    out16, _ = jax.jit(functools.partial(frame_step, config=bf16))(
-        variables, init_state(bf16, 1), frame_at(clip, 0)
-    )
-    out32, _ = jax.jit(functools.partial(frame_step, config=config))(
-        variables, init_state(config, 1), frame_at(clip, 0)
+    bf16 = mini.mini_config(dtype="bfloat16")
+    with promotion_for(bf16):
+        out16, _ = jax.jit(functools.partial(frame_step, config=bf16))(
+            variables, init_state(bf16, 1), frame_at(clip, 0)
+        )
+    out32, _ = jax.jit(functools.partial(frame_step, config=mini_config))(
+        variables, init_state(mini_config, 1), frame_at(clip, 0)
     )
     assert out16["box_code"].dtype == jnp.float32
     assert np.isfinite(out16["box_code"]).all()

@@ -123,7 +123,9 @@ def sca_reference(params, inputs, mode, points, kept=None):
 
 
 def run_sca(mode, capacity, inputs, seed=0):
-    module = attention.SpatialCrossAttention(C, HEADS, len(SHAPES), 4, mode=mode, dropout=0.0)
+    module = attention.SpatialCrossAttention(
+        embed_dims=C, num_heads=HEADS, num_levels=len(SHAPES), num_points=4, mode=mode, dropout=0.0
+    )
     query, features, reference_cam, hit_heights = inputs
     views = attention.gather_hit_views(reference_cam, hit_heights, capacity)
     variables = module.init(jax.random.key(0), query, features, SHAPES, views)
@@ -170,7 +172,13 @@ def test_temporal_self_attention_matches_loop_reference():
     # Per-queue reference points (the history half carries the reference shift).
     ref = r.uniform(size=(B, 2, Q, 2)).astype(np.float32)
     for offsets_from in ("query_and_history", "query"):
-        module = attention.TemporalSelfAttention(C, HEADS, points, offsets_from, dropout=0.0)
+        module = attention.TemporalSelfAttention(
+            embed_dims=C,
+            num_heads=HEADS,
+            num_points=points,
+            offsets_from=offsets_from,
+            dropout=0.0,
+        )
         args = (query, pos, history, current, ref, (BEV_H, BEV_W))
         variables = module.init(jax.random.key(0), *args)
         variables = perturbed(variables, 3)
@@ -210,7 +218,9 @@ def test_decoder_attention_matches_loop_reference():
     bev = r.normal(size=(B, Q, C)).astype(np.float32)
     ref = r.uniform(size=(B, nq, 2)).astype(np.float32)
 
-    cross = attention.DecoderCrossAttention(C, HEADS, points, dropout=0.0)
+    cross = attention.DecoderCrossAttention(
+        embed_dims=C, num_heads=HEADS, num_points=points, dropout=0.0
+    )
     variables = perturbed(cross.init(jax.random.key(0), query, pos, bev, (BEV_H, BEV_W), ref), 5)
     out = cross.apply(variables, query, pos, bev, (BEV_H, BEV_W), ref)
     p = as_np(variables["params"])
@@ -232,7 +242,7 @@ def test_decoder_attention_matches_loop_reference():
     expected = dense_np(p["output_proj"], expected) + query
     np.testing.assert_allclose(np.asarray(out), expected, rtol=2e-5, atol=2e-5)
 
-    self_attn = attention.MultiHeadSelfAttention(C, HEADS, dropout=0.0)
+    self_attn = attention.MultiHeadSelfAttention(embed_dims=C, num_heads=HEADS, dropout=0.0)
     variables = perturbed(self_attn.init(jax.random.key(0), query, pos), 6)
     out = self_attn.apply(variables, query, pos)
     p = as_np(variables["params"])

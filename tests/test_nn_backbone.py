@@ -39,7 +39,7 @@ def test_strided_convs_pad_symmetrically_like_pytorch():
 def test_stride_placement_caffe_vs_pytorch():
     x = jnp.zeros((1, 8, 8, 16))
     for style, strided in (("pytorch", "conv2"), ("caffe", "conv1")):
-        block = backbone.Bottleneck(4, stride=2, downsample=True, style=style)
+        block = backbone.Bottleneck(planes=4, stride=2, downsample=True, style=style)
         variables = block.init(jax.random.key(0), x)
         _, state = block.apply(variables, x, capture_intermediates=True, mutable=["intermediates"])
         inter = state["intermediates"]
@@ -98,7 +98,7 @@ def test_fpn_matches_numpy_reference():
         r.normal(size=(1, h, w, c)).astype(np.float32)
         for (h, w), c in zip(sizes, channels, strict=True)
     ]
-    fpn = neck.FPN(out_channels, num_outs=5)
+    fpn = neck.FPN(out_channels=out_channels, num_outs=5)
     variables = fpn.init(jax.random.key(0), features)
     params = jax.tree.map(
         lambda x: jnp.asarray(r.normal(size=x.shape), x.dtype), variables["params"]
@@ -195,7 +195,7 @@ def test_dcnv2_matches_a_per_pixel_reference(stride):
     """Random offsets of a few pixels (some taps land outside the map) and masks."""
     r = np.random.default_rng(3)
     x = r.normal(size=(2, 7, 6, 3)).astype(np.float32)
-    dcn = backbone.ModulatedDeformConv(4, stride=stride)
+    dcn = backbone.ModulatedDeformConv(features=4, stride=stride)
     variables = dcn.init(jax.random.key(0), x)
     params = jax.tree.map(np.asarray, variables["params"])
     params["conv_offset"]["kernel"] = r.normal(size=(3, 3, 3, 27)).astype(np.float32) * 0.5
@@ -218,7 +218,7 @@ def test_dcnv2_at_init_is_half_the_regular_conv_and_has_gradients():
     and the loss reaches the offset conv (the sampling locations are differentiable)."""
     r = np.random.default_rng(4)
     x = r.normal(size=(1, 6, 5, 3)).astype(np.float32)
-    dcn = backbone.ModulatedDeformConv(2)
+    dcn = backbone.ModulatedDeformConv(features=2)
     variables = dcn.init(jax.random.key(1), x)
     kernel = np.asarray(variables["params"]["kernel"], np.float64)
     out = np.asarray(dcn.apply(variables, x))[0]
@@ -228,7 +228,7 @@ def test_dcnv2_at_init_is_half_the_regular_conv_and_has_gradients():
 
 
 def test_dcn_bottleneck_keeps_mmcv_parameter_names():
-    block = backbone.Bottleneck(4, stride=2, downsample=True, style="pytorch", dcn=True)
+    block = backbone.Bottleneck(planes=4, stride=2, downsample=True, style="pytorch", dcn=True)
     x = jnp.zeros((1, 8, 8, 16))
     variables = block.init(jax.random.key(0), x)
     conv2 = variables["params"]["conv2"]
@@ -244,7 +244,7 @@ def test_dcnv2_gradients_match_finite_differences_of_the_reference(stride):
     needs compiled ops, which the CPU reference environment lacks)."""
     r = np.random.default_rng(5 + stride)
     x = r.normal(size=(1, 5, 4, 2))
-    dcn = backbone.ModulatedDeformConv(3, stride=stride)
+    dcn = backbone.ModulatedDeformConv(features=3, stride=stride)
     variables = dcn.init(jax.random.key(0), x.astype(np.float32))
     params = {
         "kernel": r.normal(size=(3, 3, 2, 3)),

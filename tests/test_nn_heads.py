@@ -12,7 +12,9 @@ HW, C, HEADS = (4, 5), 8, 2
 
 @pytest.fixture(scope="module")
 def head_and_variables():
-    head = BEVSegmentationHead(5, C, HEADS, 16, num_layers=2, dropout=0.0)
+    head = BEVSegmentationHead(
+        seg_classes=5, embed_dims=C, num_heads=HEADS, ffn_dims=16, seg_layers=2, dropout=0.0
+    )
     bev = jnp.zeros((2, HW[0] * HW[1], C))
     return head, head.init(jax.random.key(0), bev, HW)
 

@@ -155,7 +155,7 @@ def test_decoder_self_attention_drops_attention_probabilities():
     projected output. With identical rows, attention is uniform over identical values, so
     without attention dropout every element of the training output would be 0 or the eval
     output / (1 - p); dropped probabilities give other values."""
-    module = attention.MultiHeadSelfAttention(16, 4, dropout=0.5)
+    module = attention.MultiHeadSelfAttention(embed_dims=16, num_heads=4, dropout=0.5)
     row = np.random.default_rng(2).normal(size=(1, 1, 16)).astype(np.float32)
     x = jnp.asarray(np.repeat(row, 12, axis=1))
     pos = jnp.zeros_like(x)

@@ -7,8 +7,8 @@ import os
 import pytest
 
 from bevjax import config as config_lib
+from bevjax import constants
 from experiments import sweep
-from experiments.configs import paper_tables
 
 TABLES = "experiments/configs"
 
@@ -28,7 +28,7 @@ def flat(config):
 
 
 def row_changes(table, row, options=()):
-    base = flat(paper_tables.base_experiment(list(options)))
+    base = flat(config_lib.table_base_config(list(options)))
     config = flat(table.get_config(",".join([row, *options])))
     assert set(config) == set(base)
     return {k: v for k, v in config.items() if v != base[k]}
@@ -68,7 +68,7 @@ def test_frame_rows_and_encoder_rows():
     }
     with pytest.raises(ValueError, match="unknown row"):
         encoders.get_config("deformable")
-    with pytest.raises(ValueError, match="unknown options"):
+    with pytest.raises(ValueError, match="unknown option 'fast'"):
         encoders.get_config("local,fast")
 
 
@@ -100,7 +100,7 @@ def test_interrupted_sweep_marks_pending_rows_and_resumes(tmp_path):
             if os.path.basename(rundir) == crash_row:
                 raise RuntimeError("killed")
             # What experiments.train leaves behind: the final evaluation file.
-            metrics = {k: 0.1 * len(calls) for k in sweep.METRICS}
+            metrics = {k: 0.1 * len(calls) for k in constants.METRIC_KEYS}
             os.makedirs(rundir, exist_ok=True)
             with open(os.path.join(rundir, f"eval_{config.train.steps}.json"), "w") as f:
                 json.dump(metrics, f)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevjax import train
+from bevjax import checkpoint, train
 from bevjax.config import get_config
 
 LAYERS, QUERIES, CLASSES, MAX_GT, FRAMES = 2, 8, 10, 4, 2
@@ -221,16 +221,16 @@ def test_checkpoint_round_trip_and_exact_resume(config, setup, tmp_path):
         state, _ = step(state, train.shard_batch(batch, mesh, "jit"))
     uninterrupted = _host(state)
 
-    checkpointer = train.Checkpointer(str(tmp_path / "ckpt"), keep=2)
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"), keep=2)
     state = train.place_state(make_state(), mesh, "jit")
     for i, batch in enumerate(batches[:2]):
         state, _ = step(state, train.shard_batch(batch, mesh, "jit"))
         checkpointer.save(i + 1, state, data_state=b'{"next_index": %d}' % (i + 1))
     checkpointer.close()
 
-    checkpointer = train.Checkpointer(str(tmp_path / "ckpt"), keep=2)
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"), keep=2)
     assert checkpointer.latest_step() == 2
-    abstract = train.abstract_train_state(make_state, train.replicated_sharding(mesh))
+    abstract = checkpoint.abstract_train_state(make_state, train.replicated_sharding(mesh))
     restored, data_state = checkpointer.restore(abstract)
     assert data_state == b'{"next_index": 2}'
     assert int(restored.step) == 2
@@ -243,7 +243,7 @@ def test_checkpoint_round_trip_and_exact_resume(config, setup, tmp_path):
 def test_incomplete_checkpoint_is_never_restored(config, setup, tmp_path):
     """A save killed half-way leaves orbax's temporary directory: it is not a step."""
     tx, make_state = setup
-    checkpointer = train.Checkpointer(str(tmp_path / "ckpt"), keep=3, async_save=False)
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"), keep=3, async_save=False)
     state = make_state()
     checkpointer.save(5, state, data_state={"i": 5})
     checkpointer.close()
@@ -251,9 +251,9 @@ def test_incomplete_checkpoint_is_never_restored(config, setup, tmp_path):
     partial = tmp_path / "ckpt" / "9.orbax-checkpoint-tmp-1234567"
     (partial / "state").mkdir(parents=True)
     (partial / "state" / "garbage").write_bytes(b"\0" * 10)
-    checkpointer = train.Checkpointer(str(tmp_path / "ckpt"), keep=3)
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"), keep=3)
     assert checkpointer.all_steps() == [5]
-    abstract = train.abstract_train_state(
+    abstract = checkpoint.abstract_train_state(
         make_state, jax.sharding.SingleDeviceSharding(jax.devices()[0])
     )
     restored, data_state = checkpointer.restore(abstract)

@@ -5,31 +5,37 @@ relative) on one device, jit-sharded over 8 fake CPU devices and pmap over 8.
 """
 
 import jax
+import jax.numpy as jnp
+import mini
 import numpy as np
+import optax
 import pytest
 
-from bevjax import geometry, model, predict, train
-from bevjax.config import get_config
+from bevjax import model, predict, train
+from bevjax.poses import nuscenes_like_rig
 
 BATCH, FRAMES, MAX_GT = 8, 2, 5
 
 
 def tiny_nano_config():
-    """nano with everything shrunk so that three compilations stay fast; dropout off so
+    """The mini config shrunk further so that three compilations stay fast; dropout off so
     the three modes see the same computation (their dropout masks would differ)."""
-    config = get_config("nano")
-    m = config.model
-    m.image_hw = (32, 64)
-    m.cnn_widths = (8, 8, 16, 16)
-    m.embed_dims, m.num_heads, m.ffn_dims = 16, 2, 32
-    m.bev_hw = (6, 6)
-    m.num_encoder_layers, m.num_decoder_layers = 1, 1
-    m.num_queries = 12
-    m.sca_capacity = 0
-    m.dropout = 0.0
-    m.heatmap_head = True  # its losses are normalised over the global batch too
-    m.heatmap_velocity = True
-    m.seg_head, m.seg_layers = True, 1  # its loss is a mean over the global batch
+    config = mini.mini_config(
+        image_hw=(32, 64),
+        cnn_widths=(8, 8, 16, 16),
+        embed_dims=16,
+        ffn_dims=32,
+        bev_hw=(6, 6),
+        num_encoder_layers=1,
+        num_queries=12,
+        max_detections=300,  # nano's (decoding is not part of the train step)
+        sca_capacity=0,
+        dropout=0.0,
+        heatmap_head=True,  # its losses are normalised over the global batch too
+        heatmap_velocity=True,
+        seg_head=True,  # its loss is a mean over the global batch
+        seg_layers=1,
+    )
     config.train.batch_size = BATCH
     config.train.warmup_steps = 2
     config.train.steps = 10
@@ -40,7 +46,7 @@ def random_clips(config, rng):
     """Clips [B, T, ...] in the frame contract: a moving ego on the nuScenes-like rig
     (scaled to the model's image size), random images and boxes."""
     height, width = config.model.image_hw
-    rig = geometry.nuscenes_like_rig(width / 1600)
+    rig = nuscenes_like_rig(width / 1600)
     bev2global = np.broadcast_to(np.eye(4), (BATCH, FRAMES, 4, 4)).copy()
     bev2global[..., 0, 3] = np.arange(FRAMES)[None, :] * 3.0
     boxes = np.zeros((BATCH, FRAMES, MAX_GT, 9), np.float32)
@@ -66,6 +72,14 @@ def random_clips(config, rng):
     }
 
 
+def _record_gradients() -> optax.GradientTransformation:
+    """An identity transformation whose state is the last gradients it saw."""
+    return optax.GradientTransformation(
+        init=lambda params: jax.tree.map(jnp.zeros_like, params),
+        update=lambda updates, state, params=None: (updates, updates),
+    )
+
+
 def test_one_device_jit8_pmap8_same_step_real_model(num_fake_devices):
     """Same loss, gradients and updated parameters under the three modes.
 
@@ -77,21 +91,25 @@ def test_one_device_jit8_pmap8_same_step_real_model(num_fake_devices):
     """
     config = tiny_nano_config()
     variables = jax.tree.map(np.asarray, dict(predict.init_params(config, 0)))
-    tx = train.make_optimizer(config, model.param_labels(variables["params"]))
+    # The gradients come back as the first optimiser state of the chain (the update is
+    # then the real optimiser's): no test-only output of the train step is needed.
+    tx = optax.chain(
+        _record_gradients(), train.make_optimizer(config, model.param_labels(variables["params"]))
+    )
     host_batch = random_clips(config, np.random.default_rng(0))
     results = {}
     for name, mode, devices in (("one", "jit", 1), ("jit8", "jit", 8), ("pmap8", "pmap", 8)):
         run_config = config.copy_and_resolve_references()
         run_config.parallel.mode, run_config.parallel.num_devices = mode, devices
         mesh = train.make_mesh(run_config)
-        step = train.make_train_step(run_config, tx, mesh, with_grads=True)
+        step = train.make_train_step(run_config, tx, mesh)
         state = train.create_train_state(variables, tx, jax.random.key_data(jax.random.key(1)))
         state, metrics = step(
             train.place_state(state, mesh, mode), train.shard_batch(host_batch, mesh, mode)
         )
         results[name] = jax.tree.map(
             np.asarray,
-            train.unreplicate((state.params, metrics["grads"], metrics["loss"]), mode),
+            train.unreplicate((state.params, state.opt_state[0], metrics["loss"]), mode),
         )
     params_1, grads_1, loss_1 = results["one"]
     assert np.isfinite(loss_1) and loss_1 > 0

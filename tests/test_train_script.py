@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from bevjax import checkpoint as checkpoint_lib
+from bevjax import evaluate as evaluate_lib
+from bevjax import loop
 from bevjax import train as train_lib
-from experiments import train as train_script
 from experiments.configs import synthetic
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -55,7 +56,7 @@ def smoke_config(root, steps=6):
 def uninterrupted(data_root, tmp_path_factory):
     """A 6-step run in this process: the reference losses."""
     workdir = str(tmp_path_factory.mktemp("uninterrupted"))
-    result = train_script.train_and_evaluate(smoke_config(data_root), workdir)
+    result = loop.train_and_evaluate(smoke_config(data_root), workdir)
     return workdir, result
 
 
@@ -71,17 +72,16 @@ def test_smoke_run_writes_metrics_checkpoints_and_eval(uninterrupted):
     assert all(np.isfinite(r["loss_seg"]) for r in records if "loss" in r)
     assert os.path.isfile(os.path.join(workdir, "eval_6.json"))
     assert os.path.isfile(os.path.join(workdir, "results_6.json"))
-    steps = train_lib.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps()
+    steps = checkpoint_lib.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps()
     assert steps == [2, 4, 6]
 
 
 def test_checkpoint_evaluation_reproduces_the_final_eval(data_root, uninterrupted):
     """experiments/evaluate.py --checkpoint restores the last checkpoint and re-streams the
     held-out frames: the same metrics as the evaluation written at the end of training."""
-    from experiments import evaluate as evaluate_cli
 
     workdir, result = uninterrupted
-    metrics, extra = evaluate_cli.evaluate_checkpoint(
+    metrics, extra = evaluate_lib.evaluate_checkpoint(
         os.path.join(workdir, "checkpoints"), smoke_config(data_root), "val"
     )
     assert extra["checkpoint_step"] == 6
@@ -94,13 +94,12 @@ def test_a_variables_checkpoint_evaluates_like_its_training_checkpoint(
 ):
     """What scripts/import_checkpoint.py writes (a variables checkpoint) is read by
     experiments/evaluate.py --checkpoint like a training checkpoint directory."""
-    from experiments import evaluate as evaluate_cli
 
     workdir, result = uninterrupted
     config = smoke_config(data_root)
     variables, _ = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
     exported = checkpoint_lib.save_variables(str(tmp_path / "exported"), variables, config)
-    metrics, extra = evaluate_cli.evaluate_checkpoint(exported, config, "val")
+    metrics, extra = evaluate_lib.evaluate_checkpoint(exported, config, "val")
     assert extra["checkpoint_step"] is None
     for key in ("NDS", "mAP", "mATE", "mAVE"):
         np.testing.assert_allclose(metrics[key], result["eval"][key], rtol=1e-6, err_msg=key)
@@ -109,18 +108,17 @@ def test_a_variables_checkpoint_evaluates_like_its_training_checkpoint(
 def test_blank_images_reach_the_model(data_root, uninterrupted):
     """--blank_images: grey cameras, all else as loaded, and the detections change (the
     smoke model reads its images)."""
-    from experiments import evaluate as evaluate_cli
 
     frames = [{"images": np.arange(24, dtype=np.uint8).reshape(2, 2, 2, 3), "scene_id": 3}]
-    (blank,) = list(train_script.blank_images(frames))
+    (blank,) = list(evaluate_lib.blank_images(frames))
     assert blank["images"].dtype == np.uint8 and np.all(blank["images"] == 128)
     assert blank["scene_id"] == 3 and frames[0]["images"][0, 0, 0, 1] == 1  # input untouched
 
     workdir, _ = uninterrupted
     config = smoke_config(data_root)
     checkpoint = os.path.join(workdir, "checkpoints")
-    _, real = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val")
-    _, grey = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val", blank=True)
+    _, real = evaluate_lib.evaluate_checkpoint(checkpoint, config, "val")
+    _, grey = evaluate_lib.evaluate_checkpoint(checkpoint, config, "val", blank=True)
     assert grey["blank_images"] and not real["blank_images"]
     token = sorted(real["results"])[0]
     scores = [d["detection_score"] for d in real["results"][token]]
@@ -156,12 +154,12 @@ def test_crash_and_rerun_in_process_continues_exactly(data_root, uninterrupted, 
     then match the uninterrupted run, and the data order carries on."""
     config = smoke_config(data_root)
     workdir = str(tmp_path / "crashed")
-    iterator = _CrashAfter(train_script.make_train_iterator(config), batches=5)
+    iterator = _CrashAfter(loop.make_train_iterator(config), batches=5)
     with pytest.raises(_Crash):
-        train_script.train_and_evaluate(config, workdir, train_iterator=iterator)
+        loop.train_and_evaluate(config, workdir, train_iterator=iterator)
     checkpoints = os.path.join(workdir, "checkpoints")
-    assert train_lib.Checkpointer(checkpoints).all_steps() == [2, 4]
-    train_script.train_and_evaluate(smoke_config(data_root), workdir)
+    assert checkpoint_lib.Checkpointer(checkpoints).all_steps() == [2, 4]
+    loop.train_and_evaluate(smoke_config(data_root), workdir)
     records = _read_metrics(workdir)
     reference = _losses(_read_metrics(uninterrupted[0]))
     steps = [r["step"] for r in records if "loss" in r]
@@ -195,11 +193,11 @@ def test_nonfinite_stop_keeps_last_good_checkpoint(data_root, tmp_path):
     config = smoke_config(data_root)
     config.train.max_nonfinite_in_a_row = 2
     workdir = str(tmp_path / "nonfinite")
-    iterator = _PoisonAfter(train_script.make_train_iterator(config), good=2)
+    iterator = _PoisonAfter(loop.make_train_iterator(config), good=2)
     with pytest.raises(train_lib.NonFiniteError, match="2 non-finite updates in a row"):
-        train_script.train_and_evaluate(config, workdir, train_iterator=iterator)
+        loop.train_and_evaluate(config, workdir, train_iterator=iterator)
     checkpoints = os.path.join(workdir, "checkpoints")
-    assert train_lib.Checkpointer(checkpoints).all_steps() == [2]
+    assert checkpoint_lib.Checkpointer(checkpoints).all_steps() == [2]
     variables, step = checkpoint_lib.load_variables(checkpoints, config)
     assert step == 2
     import jax
@@ -246,7 +244,7 @@ def test_sigkill_then_restart_resumes_with_same_losses(data_root, uninterrupted,
     assert process.returncode == -signal.SIGKILL
     killed_records = len(_read_metrics(workdir))
     checkpoints = os.path.join(workdir, "checkpoints")
-    complete = train_lib.Checkpointer(checkpoints).all_steps()
+    complete = checkpoint_lib.Checkpointer(checkpoints).all_steps()
     assert complete and max(complete) < 6
     # What a save killed half-way leaves: orbax's temporary directory, never renamed.
     partial = os.path.join(checkpoints, f"{max(complete) + 2}.orbax-checkpoint-tmp-99")
@@ -275,19 +273,18 @@ def test_seg_training_asks_for_a_source_with_masks():
     for source in ("nuscenes", "mcap"):
         config.data.source, config.data.root = source, "/nonexistent"
         with pytest.raises(ValueError, match="seg_head"):
-            train_script.make_train_iterator(config)
+            loop.make_train_iterator(config)
 
 
 def test_extrinsics_noise_evaluation_is_seeded_and_changes_detections(data_root, uninterrupted):
     """--extrinsics_noise: the same seed gives the same detections, noise changes them."""
-    from experiments import evaluate as evaluate_cli
 
     workdir, _ = uninterrupted
     config = smoke_config(data_root)
     checkpoint = os.path.join(workdir, "checkpoints")
-    _, clean = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val")
-    _, noisy = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val", noise_level=4.0)
-    _, again = evaluate_cli.evaluate_checkpoint(checkpoint, config, "val", noise_level=4.0)
+    _, clean = evaluate_lib.evaluate_checkpoint(checkpoint, config, "val")
+    _, noisy = evaluate_lib.evaluate_checkpoint(checkpoint, config, "val", noise_level=4.0)
+    _, again = evaluate_lib.evaluate_checkpoint(checkpoint, config, "val", noise_level=4.0)
     assert noisy["extrinsics_noise"] == {"level": 4.0, "seed": 0}
     token = sorted(clean["results"])[0]
     boxes = [d["translation"] for d in clean["results"][token]]
@@ -302,9 +299,9 @@ def test_a_random_resnet_is_refused_before_any_data_work(tmp_path):
     config = bevformer.get_config("tiny,local")
     config.data.root = str(tmp_path / "no_dataset_here")
     with pytest.raises(ValueError, match="import_checkpoint.py"):
-        train_script.train_and_evaluate(config, str(tmp_path / "run"))
+        loop.train_and_evaluate(config, str(tmp_path / "run"))
     config.train.allow_random_backbone = True
-    train_script.check_backbone_init(config, None)  # allowed (with a warning)
+    loop.check_backbone_init(config, None)  # allowed (with a warning)
 
 
 def test_init_from_starts_from_the_given_variables(data_root, uninterrupted, tmp_path):
@@ -322,7 +319,7 @@ def test_init_from_starts_from_the_given_variables(data_root, uninterrupted, tmp
     given = jax.tree.map(lambda x: np.asarray(x) + 0.05, fresh)
     source = checkpoint_lib.save_variables(str(tmp_path / "given"), given, config)
     workdir = str(tmp_path / "run")
-    train_script.train_and_evaluate(config, workdir, init_from=source)
+    loop.train_and_evaluate(config, workdir, init_from=source)
     trained, step = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
     assert step == 6
     moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), trained, given)

@@ -1,13 +1,14 @@
-"""bevjax.viz: box corners by hand, wireframes land where lidar2img projects them."""
+"""bevjax.poses.box_corners by hand; bevjax.viz: wireframes land where lidar2img projects them."""
 
 import numpy as np
 
-from bevjax import geometry, viz
+from bevjax import viz
+from bevjax.poses import box_corners, nuscenes_like_rig
 
 
 def test_box_corners_hand_computed():
     box = np.array([[1.0, 2.0, 1.0, 2.0, 4.0, 2.0, np.pi / 2, 0.0, 0.0]])  # length along +y
-    corners = viz.box_corners(box)[0]
+    corners = box_corners(box)[0]
     expected_footprint = {(2.0, 4.0), (0.0, 4.0), (0.0, 0.0), (2.0, 0.0)}
     assert {tuple(np.round(c[:2], 6)) for c in corners[:4]} == expected_footprint
     np.testing.assert_allclose(corners[0, :2], [0.0, 4.0], atol=1e-9)  # front-left first
@@ -18,13 +19,13 @@ def test_box_corners_hand_computed():
 def test_wireframe_drawn_at_projected_corners():
     """A front camera of the nuScenes-like rig (scaled): each visible corner's projected
     pixel is painted in the box colour."""
-    rig = geometry.nuscenes_like_rig(0.1)
+    rig = nuscenes_like_rig(0.1)
     lidar2img = rig["ego2img"][0]  # CAM_FRONT, ego frame
     height, width = rig["image_hw"]
     image = np.zeros((height, width, 3), np.uint8)
     box = np.array([[15.0, 0.5, 0.8, 2.0, 4.0, 1.6, 0.3, 0.0, 0.0]])
     drawn = viz.draw_on_camera(image, lidar2img, box, [(255, 0, 0)])
-    corners = viz.box_corners(box)[0]
+    corners = box_corners(box)[0]
     projected = np.concatenate([corners, np.ones((8, 1))], 1) @ lidar2img.T
     pixels = projected[:, :2] / projected[:, 2:3]
     for u, v in pixels:
@@ -35,7 +36,7 @@ def test_wireframe_drawn_at_projected_corners():
 
 
 def test_detection_figure_layout():
-    rig = geometry.nuscenes_like_rig(0.1)
+    rig = nuscenes_like_rig(0.1)
     height, width = rig["image_hw"]
     frame = {
         "images": np.zeros((6, height, width, 3), np.uint8),

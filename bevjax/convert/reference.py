@@ -31,33 +31,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from bevjax.config import apply_reference_switches
 from bevjax.convert.keymap import official_box_code
 
 OFFICIAL_PRESETS = ("tiny", "small", "base")
-
-
-def apply_reference_switches(
-    config: ml_collections.ConfigDict, legacy_shift: bool = False
-) -> ml_collections.ConfigDict:
-    """Turn every reference-compatibility switch of `config` on (in place; returned)."""
-    m, d = config.model, config.data
-    m.history_alignment = "reference"
-    m.can_bus_mode = "reference"
-    m.rotate_center = (100.0, 100.0)
-    m.legacy_shift = bool(legacy_shift)
-    m.align_history = True
-    m.temporal = True
-    m.sca = "local"
-    m.sca_capacity = 0
-    m.offsets_from = "query_and_history"
-    m.heatmap_head = False
-    m.heatmap_velocity = False
-    m.seg_head = False
-    m.dropout = 0.1
-    d.bev_frame = "lidar"
-    d.clip_sampling = "reference"
-    d.flip_prob = 0.0
-    return config
 
 
 def reference_config(

@@ -15,6 +15,7 @@ time order) for clip sampling.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import ml_collections
 
@@ -38,21 +39,12 @@ __all__ = [
 SOURCES = ("synthetic", "nuscenes", "mcap")
 
 
-def generate_synthetic(
-    root: str,
-    num_scenes: int = 10,
-    samples_per_scene: int = 40,
-    scale: float = 0.25,
-    seed: int = 0,
-    formats=("nuscenes", "mcap"),
-    **kwargs,
-) -> dict:
-    """Write a synthetic dataset (see `bevjax.data.synthetic.generate_synthetic`)."""
+def generate_synthetic(root: str, *args: Any, **kwargs: Any) -> dict:
+    """Write a synthetic dataset: `bevjax.data.synthetic.generate_synthetic` (its
+    arguments), imported only when called (the world's renderer is heavy to import)."""
     from bevjax.data import synthetic
 
-    return synthetic.generate_synthetic(
-        root, num_scenes, samples_per_scene, scale, seed, formats, **kwargs
-    )
+    return synthetic.generate_synthetic(root, *args, **kwargs)
 
 
 def _synthetic_ready(root: str) -> bool:

@@ -1,8 +1,7 @@
 """Names, errors and pose arithmetic shared by every data source (numpy only).
 
 Everything here runs in grain worker processes too, so it imports numpy and opencv and
-nothing that pulls in JAX (the pose helpers of `bevjax.geometry` are used by the sources
-while they build their index in the main process).
+nothing that pulls in JAX (the pose arithmetic itself is `bevjax.poses`, numpy only).
 
 Conventions (see DESIGN.md, the frame contract):
 - boxes `[M, 9]` = x, y, z (centre), w, l, h, yaw, vx, vy in the BEV frame; the length
@@ -21,6 +20,8 @@ import os
 
 import cv2
 import numpy as np
+
+from bevjax import poses
 
 # SPEC 6 class order.
 CLASS_NAMES = (
@@ -165,16 +166,6 @@ def encode_jpeg(image_rgb: np.ndarray, quality: int = 92) -> bytes:
 
 
 # ------------------------------------------------------------------- poses
-def yaw_of(R: np.ndarray) -> np.ndarray:
-    """Heading of the rotated x axis `[...]` from rotations `[..., 3, 3]`."""
-    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 def global_boxes_to_bev(
     translation: np.ndarray,
     size_wlh: np.ndarray,
@@ -195,9 +186,9 @@ def global_boxes_to_bev(
     centre = (translation - bev2global[:3, 3]) @ R_bev  # R^T (p - t), row-wise
     R_box = np.einsum("ji,mjk->mik", R_bev, rotation)  # R_bev^T R_box
     vel = velocity @ R_bev
-    boxes = np.concatenate([centre, size_wlh, yaw_of(R_box)[:, None], vel[:, :2]], axis=1).reshape(
-        -1, 9
-    )
+    boxes = np.concatenate(
+        [centre, size_wlh, poses.yaw_of(R_box)[:, None], vel[:, :2]], axis=1
+    ).reshape(-1, 9)
     return boxes
 
 
@@ -220,19 +211,6 @@ def devkit_velocity(
     return (np.asarray(last, np.float64) - np.asarray(first, np.float64)) / dt
 
 
-def _quat_from_matrix_np(R: np.ndarray) -> np.ndarray:
-    """`[3, 3]` -> (w, x, y, z), w >= 0 (a local copy so workers never import geometry)."""
-    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(x, R[2, 1] - R[1, 2])
-    y = np.copysign(y, R[0, 2] - R[2, 0])
-    z = np.copysign(z, R[1, 0] - R[0, 1])
-    q = np.array([w, x, y, z])
-    return q / np.linalg.norm(q)
-
-
 def can_bus_vectors(
     bev2global: np.ndarray, timestamps: np.ndarray, scene_ids: np.ndarray
 ) -> np.ndarray:
@@ -247,7 +225,9 @@ def can_bus_vectors(
       [13:16] velocity: translation delta / dt;
       [16:18] relative yaw (rad, deg): yaw_f - yaw_p wrapped to [-pi, pi).
     A scene's first frame is all zeros (the acceleration of its second frame too, as there
-    is no earlier velocity).
+    is no earlier velocity). Slots 0:7 and 16:18 come from `poses.relative_motion` and
+    `poses.matrix_to_quat`, the functions the model runs in its graph to recompute them
+    (`model.relative_can_bus`).
 
     Args:
       bev2global: `[F, 4, 4]`; timestamps: `[F]` seconds; scene_ids: `[F]`.
@@ -261,18 +241,16 @@ def can_bus_vectors(
         if scene_ids[f] != scene_ids[f - 1]:
             continue
         dt = float(timestamps[f] - timestamps[f - 1])
-        R_f, R_p = bev2global[f, :3, :3], bev2global[f - 1, :3, :3]
-        delta_world = bev2global[f, :3, 3] - bev2global[f - 1, :3, 3]
-        delta = R_f.T @ delta_world
-        R_rel = R_p.T @ R_f
-        yaw_rel = float(wrap_angle(yaw_of(R_rel)))
-        out[f, 0:3] = delta
-        out[f, 3:7] = _quat_from_matrix_np(R_rel)
+        motion = poses.relative_motion(bev2global[f - 1], bev2global[f])
+        yaw_rel = float(poses.wrap_angle(motion.yaw))
+        out[f, 0:3] = motion.delta
+        out[f, 3:7] = poses.matrix_to_quat(motion.rotation)
         if dt > 0:
-            velocity_world[f] = delta_world / dt
-            out[f, 13:16] = delta / dt
+            velocity_world[f] = (bev2global[f, :3, 3] - bev2global[f - 1, :3, 3]) / dt
+            out[f, 13:16] = motion.delta / dt
             out[f, 10:13] = (0.0, 0.0, yaw_rel / dt)
             if f >= 2 and scene_ids[f - 2] == scene_ids[f]:
+                R_f = bev2global[f, :3, :3]
                 out[f, 7:10] = R_f.T @ (velocity_world[f] - velocity_world[f - 1]) / dt
         out[f, 16] = yaw_rel
         out[f, 17] = np.degrees(yaw_rel)
@@ -289,19 +267,6 @@ def check_can_bus_layout(layout: str) -> str:
     return layout
 
 
-def quaternion_yaw(quaternions_wxyz: np.ndarray) -> np.ndarray:
-    """Yaw `[...]` (radians, in (-pi, pi]) of the x axis rotated by `[..., 4]` (w, x, y, z).
-
-    The nuScenes devkit's `quaternion_yaw`: v = R(q) (1, 0, 0), yaw = arctan2(v_y, v_x).
-    Written from the quaternion directly (R(q) e_x = (w^2 + x^2 - y^2 - z^2,
-    2 (xy + wz), 2 (xz - wy)) / |q|^2), so a non-unit quaternion gives the yaw of its
-    normalised rotation, as the devkit's normalising `rotation_matrix` does.
-    """
-    q = np.asarray(quaternions_wxyz, np.float64)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.arctan2(2.0 * (x * y + w * z), w * w + x * x - y * y - z * z)
-
-
 def reference_can_bus_vectors(translations: np.ndarray, quaternions_wxyz: np.ndarray) -> np.ndarray:
     """The 18-value CAN-bus vector of every keyframe in the official layout (SPEC 9).
 
@@ -316,9 +281,9 @@ def reference_can_bus_vectors(translations: np.ndarray, quaternions_wxyz: np.nda
               of the nuScenes CAN-bus expansion's 'pose' messages here; that expansion is
               not read yet;
       [16]    patch angle in radians: [17] / 180 * pi;
-      [17]    patch angle in degrees: the devkit yaw of the quaternion (`quaternion_yaw`)
+      [17]    patch angle in degrees: the devkit yaw of the quaternion (`poses.quat_to_yaw`)
               in degrees, + 360 where negative, so in [0, 360).
-    The host keeps float64: the loader hands float32 to the device (`_device_frame`),
+    The host keeps float64: the loader hands float32 to the device (`loader.device_arrays`),
     where an absolute world translation of up to ~2 km resolves to ~1e-4 m (float32
     spacing 1.2e-4 m between 1024 and 2048 m), a few 1e-4 m on the difference.
 
@@ -336,7 +301,7 @@ def reference_can_bus_vectors(translations: np.ndarray, quaternions_wxyz: np.nda
         raise ValueError(
             f"quaternions_wxyz must have shape [F, 4] = {[len(t), 4]}, got {list(q.shape)}"
         )
-    degrees = np.degrees(quaternion_yaw(q))
+    degrees = np.degrees(poses.quat_to_yaw(q))
     degrees = np.where(degrees < 0, degrees + 360.0, degrees)
     out = np.zeros((len(t), 18), np.float64)
     out[:, 0:3] = t

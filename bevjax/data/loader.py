@@ -36,16 +36,17 @@ can_bus) and `sample_token` (host keys, see `split_host_keys`, which casts to fl
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator, Mapping
+from typing import Any
 
 import grain.python as grain
 import ml_collections
 import numpy as np
 
+from bevjax.constants import PC_RANGE
 from bevjax.data import clips as clips_lib
 from bevjax.data import transforms as T
 
-PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)  # = geometry.PC_RANGE (no JAX import here)
 GT_INT_KEYS = ("gt_labels", "gt_attrs", "gt_visibility", "gt_num_pts", "gt_instance")
 HOST_KEYS = ("sample_token", "ego_translation", "log_time_ns")
 
@@ -136,11 +137,13 @@ def filter_and_pad_gt(
     return out
 
 
-def _device_frame(frame: dict) -> dict:
-    """The numeric keys of a frame in device dtypes (float32, int32, bool)."""
+def device_arrays(arrays: Mapping[str, Any], skip: Collection[str] = ()) -> dict[str, np.ndarray]:
+    """The numeric values of `arrays` in device dtypes: floats -> float32, uint8 and bool
+    as they are (images, masks), other integers -> int32. Strings and other non-numeric
+    values, and the keys in `skip`, are left out (they stay on the host)."""
     out = {}
-    for key, value in frame.items():
-        if key in HOST_KEYS:
+    for key, value in arrays.items():
+        if key in skip:
             continue
         value = np.asarray(value)
         if value.dtype.kind == "f":
@@ -213,22 +216,13 @@ class ClipTransform(grain.RandomMapTransform):
             frame = filter_and_pad_gt(
                 frame, int(self.data.max_gt), keep_empty=not self.data.get("filter_empty_gt", True)
             )
-            frame = _device_frame(frame)
+            frame = device_arrays(frame, skip=HOST_KEYS)
             frame["valid"] = np.bool_(ok)
             frame["frame_index"] = np.int32(f)
             if not ok:
                 frame["scene_id"] = np.int32(-1)
             out.append(frame)
         return {k: np.stack([fr[k] for fr in out]) for k in out[-1]}
-
-
-def clip_length(config: ml_collections.ConfigDict) -> int:
-    """Frames per training clip: config.data.clip_length, else config.train.clip_length."""
-    if "clip_length" in config.data and config.data.clip_length:
-        return int(config.data.clip_length)
-    if "train" in config and "clip_length" in config.train:
-        return int(config.train.clip_length)
-    return 4
 
 
 def _shards(shard_index: int | None, shard_count: int | None) -> tuple[int, int]:
@@ -299,7 +293,7 @@ def make_train_loader(
         seed=int(seed) % 2**32,
     )
     operations = [
-        ClipTransform(source, data, clip_length(config), int(data.get("clip_window", 4))),
+        ClipTransform(source, data, int(config.train.clip_length), int(data.clip_window)),
         grain.Batch(batch_size=global_batch // shard_count, drop_remainder=True),
     ]
     workers = int(data.get("num_workers", 0)) if worker_count is None else worker_count
@@ -392,4 +386,4 @@ def make_eval_iterator(
 def split_host_keys(batch: dict) -> tuple[dict, dict]:
     """(device batch: numeric keys in float32 / int32 / bool, host batch: the rest)."""
     host = {k: v for k, v in batch.items() if k in HOST_KEYS}
-    return _device_frame(batch), host
+    return device_arrays(batch, skip=HOST_KEYS), host

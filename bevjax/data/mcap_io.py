@@ -54,6 +54,7 @@ from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 
+from bevjax import poses
 from bevjax.data.common import (
     ATTRIBUTE_NAMES,
     CAMERA_NAMES,
@@ -68,6 +69,7 @@ from bevjax.data.common import (
     devkit_velocity,
     global_boxes_to_bev,
 )
+from bevjax.data.nuscenes import _token
 
 IMAGE_TOPIC = re.compile(r"^/(cam_[a-z_]+)/image_rect_compressed$", re.IGNORECASE)
 INFO_TOPIC = re.compile(r"^/(cam_[a-z_]+)/camera_info$", re.IGNORECASE)
@@ -110,24 +112,23 @@ def _to_stamp(ns: int) -> Timestamp:
     return Timestamp(seconds=int(ns // 1_000_000_000), nanos=int(ns % 1_000_000_000))
 
 
-def _quat_xyzw_to_matrix(q) -> np.ndarray:
-    from bevjax import geometry
-
-    return geometry.quat_to_matrix(np.array([q.w, q.x, q.y, q.z], np.float64))
-
-
-def _transform_of(msg) -> np.ndarray:
-    from bevjax import geometry
-
-    t = msg.translation
-    return geometry.make_transform(_quat_xyzw_to_matrix(msg.rotation), np.array([t.x, t.y, t.z]))
+def _wxyz(q: Quaternion) -> np.ndarray:
+    """`[4]` (w, x, y, z) of a foxglove Quaternion (fields x, y, z, w)."""
+    return np.array([q.w, q.x, q.y, q.z], np.float64)
 
 
 def _quaternion_msg(R: np.ndarray) -> Quaternion:
-    from bevjax import geometry
-
-    w, x, y, z = geometry.matrix_to_quat(R)
+    """The foxglove Quaternion of a rotation `[3, 3]` (w >= 0)."""
+    w, x, y, z = poses.matrix_to_quat(R)
     return Quaternion(x=x, y=y, z=z, w=w)
+
+
+def _transform_of(msg: FrameTransform) -> np.ndarray:
+    """Rigid transform `[4, 4]` (child -> parent) of a FrameTransform."""
+    t = msg.translation
+    return poses.make_transform(
+        poses.quat_to_matrix(_wxyz(msg.rotation)), np.array([t.x, t.y, t.z])
+    )
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
@@ -158,25 +159,23 @@ def interpolate_quaternion(times_ns: np.ndarray, quaternions: np.ndarray, t_ns: 
     return _slerp(np.asarray(quaternions[i - 1], np.float64), np.asarray(quaternions[i]), a)
 
 
-def interpolate_pose(times_ns: np.ndarray, poses: np.ndarray, t_ns: int) -> np.ndarray:
-    """Pose `[4, 4]` at `t_ns` from sorted samples (`times_ns [P]`, `poses [P, 4, 4]`).
+def interpolate_pose(times_ns: np.ndarray, transforms: np.ndarray, t_ns: int) -> np.ndarray:
+    """Pose `[4, 4]` at `t_ns` from sorted samples (`times_ns [P]`, `transforms [P, 4, 4]`).
 
     Linear in translation, slerp in rotation; clamped to the end poses outside the range.
     """
-    from bevjax import geometry
-
     i = int(np.searchsorted(times_ns, t_ns))
     if i == 0 or i == len(times_ns):
-        return poses[0 if i == 0 else -1].copy()
+        return transforms[0 if i == 0 else -1].copy()
     t0, t1 = times_ns[i - 1], times_ns[i]
     a = 0.0 if t1 == t0 else (t_ns - t0) / (t1 - t0)
     if a == 0.0:
-        return poses[i - 1].copy()
-    q0 = geometry.matrix_to_quat(poses[i - 1, :3, :3])
-    q1 = geometry.matrix_to_quat(poses[i, :3, :3])
-    R = geometry.quat_to_matrix(_slerp(q0, q1, a))
-    t = (1 - a) * poses[i - 1, :3, 3] + a * poses[i, :3, 3]
-    return geometry.make_transform(R, t)
+        return transforms[i - 1].copy()
+    q0 = poses.matrix_to_quat(transforms[i - 1, :3, :3])
+    q1 = poses.matrix_to_quat(transforms[i, :3, :3])
+    R = poses.quat_to_matrix(_slerp(q0, q1, a))
+    t = (1 - a) * transforms[i - 1, :3, 3] + a * transforms[i, :3, 3]
+    return poses.make_transform(R, t)
 
 
 def _camera_name(raw: str) -> str:
@@ -214,7 +213,7 @@ class _FileScan:
         self.static_tf: dict[str, np.ndarray] = {}
         self.ego_times: list[int] = []
         self.ego_poses: list[np.ndarray] = []
-        self.ego_quaternions: list[tuple[float, float, float, float]] = []  # w, x, y, z
+        self.ego_quaternions: list[np.ndarray] = []  # [4] w, x, y, z
         self.annotations: dict[int, list] = {}
         self.expected_keyframes: int | None = None
         self.truncated_error: str | None = None
@@ -299,8 +298,7 @@ class _FileScan:
                 stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else log_time
                 self.ego_times.append(stamp)
                 self.ego_poses.append(_transform_of(msg))
-                q = msg.rotation
-                self.ego_quaternions.append((q.w, q.x, q.y, q.z))
+                self.ego_quaternions.append(_wxyz(msg.rotation))
             elif parent == "base_link":
                 self.static_tf.setdefault(child.upper(), _transform_of(msg))
             return
@@ -371,11 +369,59 @@ class McapSource:
         return len(self._frames)
 
     def _index_file(self, scene_id: int, path: str, allow_truncated: bool) -> list[dict]:
-        from bevjax import geometry
+        """The frames of one file (no `can_bus` yet), in time order.
 
+        Also records the file's truncation (`truncation_errors`, `frames_lost`) and the
+        rectification maps of its distorted cameras (`_rectify`).
+        """
         scan = _FileScan(path, allow_truncated, self.cameras)
+        groups = self._keyframe_groups(scan)
+        if not groups:
+            return []
+        _check_streams(scan, self.cameras, self.bev_frame)
+        ego = _EgoTrajectory(scan)
+        intrinsics = self._intrinsics(scene_id, scan)
+        lidar2ego = scan.static_tf.get(LIDAR_NAME, np.eye(4))
+        boxes_at, tracks = _boxes_and_tracks(scan, groups)
+        instance_ids = {name: i for i, name in enumerate(tracks)}
+        image_hw = [
+            (scan.calibration[c][1].height, scan.calibration[c][1].width) for c in self.cameras
+        ]
+        frames = []
+        first_time = groups[0]["log_time"]
+        for g in groups:
+            t_key = g["log_time"]
+            ego2global_key, bev2global, lidar2img = self._camera_geometry(
+                g, ego, lidar2ego, intrinsics, scan.static_tf
+            )
+            boxes = boxes_at[t_key]
+            gt = _ground_truth(
+                boxes, _box_velocities(boxes, tracks, t_key), bev2global, instance_ids
+            )
+            token = next((b["sample_token"] for b in boxes if b["sample_token"]), None)
+            frames.append(
+                {
+                    "lidar2img": lidar2img.astype(np.float32),
+                    "bev2global": bev2global,
+                    "timestamp": np.float64((t_key - first_time) * 1e-9),
+                    "scene_id": np.int32(scene_id),
+                    "sample_token": token or f"{os.path.basename(path)}@{t_key}",
+                    "ego_translation": ego2global_key[:3, 3].copy(),
+                    "log_time_ns": np.int64(t_key),
+                    "_ego_quaternion": ego.quaternion_at(t_key),
+                    **gt,
+                    "_path": path,
+                    "_images": g["images"],
+                    "_image_hw": list(image_hw),
+                }
+            )
+        return frames
+
+    def _keyframe_groups(self, scan: _FileScan) -> list[dict]:
+        """The file's complete keyframes (see `_keyframes_at`, `_group_keyframes`); a
+        truncated file adds to `truncation_errors` and `frames_lost`."""
         if scan.truncated_error:
-            self.truncation_errors[path] = scan.truncated_error
+            self.truncation_errors[scan.path] = scan.truncated_error
         if scan.annotations:
             groups, incomplete = _keyframes_at(sorted(scan.annotations), scan.images, self.cameras)
         else:
@@ -387,40 +433,17 @@ class McapSource:
                 else scan.expected_keyframes - len(groups)
             )
             self.frames_lost += max(0, lost)
-        if not groups:
-            return []
-        for cam in self.cameras:
-            if cam not in scan.calibration:
-                raise McapFormatError(
-                    path, f"/{cam}/camera_info", None, f"missing calibration of {cam}"
-                )
-            if cam not in scan.static_tf:
-                raise McapFormatError(path, TF_TOPIC, None, f"missing transform base_link -> {cam}")
-        if not scan.ego_times:
-            raise McapFormatError(path, TF_TOPIC, None, "no ego pose (map -> base_link) transforms")
-        if self.bev_frame == "lidar" and LIDAR_NAME not in scan.static_tf:
-            raise McapFormatError(
-                path, TF_TOPIC, None, f"missing transform base_link -> {LIDAR_NAME}"
-            )
-        order = np.argsort(scan.ego_times, kind="stable")
-        ego_times = np.asarray(scan.ego_times, np.int64)[order]
-        ego_poses = np.stack(scan.ego_poses)[order]
-        ego_quaternions = np.asarray(scan.ego_quaternions, np.float64)[order]
+        return groups
 
-        def ego_pose(t_ns: int, topic: str) -> np.ndarray:
-            if (
-                t_ns < ego_times[0] - MAX_POSE_EXTRAPOLATION_S * 1e9
-                or t_ns > ego_times[-1] + MAX_POSE_EXTRAPOLATION_S * 1e9
-            ):
-                raise McapFormatError(path, topic, t_ns, "no ego pose on /tf near this time")
-            return interpolate_pose(ego_times, ego_poses, t_ns)
-
+    def _intrinsics(self, scene_id: int, scan: _FileScan) -> list[np.ndarray]:
+        """`K [3, 3]` of each camera; a distorted camera's rectification map goes to
+        `_rectify[(scene_id, camera index)]`."""
         intrinsics = []
         for c, cam in enumerate(self.cameras):
             info_time, info = scan.calibration[cam]
             if len(info.K) != 9:
                 raise McapFormatError(
-                    path,
+                    scan.path,
                     f"/{cam}/camera_info",
                     info_time,
                     f"K has {len(info.K)} values, expected 9",
@@ -433,88 +456,30 @@ class McapSource:
                 self._rectify[(scene_id, c)] = _rectification_map(
                     K, D, model, (info.height, info.width)
                 )
-        lidar2ego = scan.static_tf.get(LIDAR_NAME, np.eye(4))
+        return intrinsics
 
-        # Ground truth: entities per keyframe; velocities from each instance's neighbours.
-        boxes_at: dict[int, list[dict]] = {}
-        tracks: dict[str, list[tuple[int, np.ndarray]]] = {}
-        for g in groups:
-            boxes = []
-            for update in scan.annotations.get(g["log_time"], []):
-                for entity in update.entities:
-                    boxes.extend(_entity_boxes(entity))
-            boxes_at[g["log_time"]] = boxes
-            for b in boxes:
-                tracks.setdefault(b["instance"], []).append((g["log_time"], b["translation"]))
-        instance_ids = {name: i for i, name in enumerate(tracks)}
-
-        frames = []
-        first_time = groups[0]["log_time"]
-        for g in groups:
-            t_key = g["log_time"]
-            ego2global_key = ego_pose(t_key, TF_TOPIC)
-            bev2global = ego2global_key @ lidar2ego if self.bev_frame == "lidar" else ego2global_key
-            global2bev = geometry.invert_transform(bev2global)
-            lidar2img = []
-            for c, cam in enumerate(self.cameras):
-                stamp = g["stamps"][cam]
-                cam2bev = (
-                    global2bev
-                    @ ego_pose(stamp, f"/{cam}/image_rect_compressed")
-                    @ scan.static_tf[cam]
-                )
-                lidar2img.append(geometry.lidar2img_from_calibration(intrinsics[c], cam2bev))
-            boxes = boxes_at[t_key]
-            m = len(boxes)
-            velocity = np.zeros((m, 3))
-            for k, b in enumerate(boxes):
-                track = tracks[b["instance"]]
-                j = next(i for i, (t, _) in enumerate(track) if t == t_key)
-                first = track[j - 1] if j > 0 else track[j]
-                last = track[j + 1] if j + 1 < len(track) else track[j]
-                velocity[k] = devkit_velocity(
-                    [first[1], last[1]],
-                    [first[0] * 1e-9, last[0] * 1e-9],
-                    j > 0,
-                    j + 1 < len(track),
-                )
-            gt = global_boxes_to_bev(
-                np.asarray([b["translation"] for b in boxes]).reshape(m, 3),
-                np.asarray([b["size_wlh"] for b in boxes]).reshape(m, 3),
-                np.asarray([b["rotation"] for b in boxes]).reshape(m, 3, 3),
-                velocity,
-                bev2global,
+    def _camera_geometry(
+        self,
+        group: dict,
+        ego: _EgoTrajectory,
+        lidar2ego: np.ndarray,
+        intrinsics: list[np.ndarray],
+        static_tf: dict[str, np.ndarray],
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ego2global `[4, 4]` and bev2global `[4, 4]` at the keyframe time, lidar2img
+        `[N, 4, 4] float64`), each camera through the ego pose at its own timestamp."""
+        t_key = group["log_time"]
+        ego2global_key = ego.pose_at(t_key, TF_TOPIC)
+        bev2global = ego2global_key @ lidar2ego if self.bev_frame == "lidar" else ego2global_key
+        global2bev = poses.invert_transform(bev2global)
+        lidar2img = []
+        for c, cam in enumerate(self.cameras):
+            stamp = group["stamps"][cam]
+            cam2bev = (
+                global2bev @ ego.pose_at(stamp, f"/{cam}/image_rect_compressed") @ static_tf[cam]
             )
-            token = next((b["sample_token"] for b in boxes if b["sample_token"]), None)
-            frames.append(
-                {
-                    "lidar2img": np.stack(lidar2img).astype(np.float32),
-                    "bev2global": bev2global,
-                    "timestamp": np.float64((t_key - first_time) * 1e-9),
-                    "scene_id": np.int32(scene_id),
-                    "sample_token": token or f"{os.path.basename(path)}@{t_key}",
-                    "ego_translation": ego2global_key[:3, 3].copy(),
-                    "log_time_ns": np.int64(t_key),
-                    "_ego_quaternion": interpolate_quaternion(ego_times, ego_quaternions, t_key),
-                    "gt_boxes": gt.astype(np.float32),
-                    "gt_labels": np.asarray([b["label"] for b in boxes], np.int32).reshape(m),
-                    "gt_attrs": np.asarray([b["attribute"] for b in boxes], np.int32).reshape(m),
-                    "gt_visibility": np.asarray([b["visibility"] for b in boxes], np.int32).reshape(
-                        m
-                    ),
-                    "gt_num_pts": np.asarray([b["num_pts"] for b in boxes], np.int32).reshape(m),
-                    "gt_instance": np.asarray(
-                        [instance_ids[b["instance"]] for b in boxes], np.int32
-                    ).reshape(m),
-                    "_path": path,
-                    "_images": g["images"],
-                    "_image_hw": [
-                        (scan.calibration[c][1].height, scan.calibration[c][1].width)
-                        for c in self.cameras
-                    ],
-                }
-            )
-        return frames
+            lidar2img.append(poses.lidar2img_from_calibration(intrinsics[c], cam2bev))
+        return ego2global_key, bev2global, np.stack(lidar2img)
 
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self._frames):
@@ -543,6 +508,119 @@ class McapSource:
         frame = {k: v for k, v in meta.items() if not k.startswith("_")}
         frame["images"] = np.stack(images)
         return frame
+
+
+def _check_streams(scan: _FileScan, cameras: Sequence[str], bev_frame: str) -> None:
+    """Raise unless the file has every camera's calibration and base_link transform, ego
+    poses, and (for the LiDAR BEV frame) base_link -> LIDAR_TOP."""
+    path = scan.path
+    for cam in cameras:
+        if cam not in scan.calibration:
+            raise McapFormatError(
+                path, f"/{cam}/camera_info", None, f"missing calibration of {cam}"
+            )
+        if cam not in scan.static_tf:
+            raise McapFormatError(path, TF_TOPIC, None, f"missing transform base_link -> {cam}")
+    if not scan.ego_times:
+        raise McapFormatError(path, TF_TOPIC, None, "no ego pose (map -> base_link) transforms")
+    if bev_frame == "lidar" and LIDAR_NAME not in scan.static_tf:
+        raise McapFormatError(path, TF_TOPIC, None, f"missing transform base_link -> {LIDAR_NAME}")
+
+
+class _EgoTrajectory:
+    """The map -> base_link messages of one file, sorted by time (stable).
+
+    `times [P] int64` ns, `ego2global [P, 4, 4]`, `quaternions [P, 4]` (w, x, y, z, as given).
+    """
+
+    def __init__(self, scan: _FileScan):
+        self.path = scan.path
+        order = np.argsort(scan.ego_times, kind="stable")
+        self.times = np.asarray(scan.ego_times, np.int64)[order]
+        self.ego2global = np.stack(scan.ego_poses)[order]
+        self.quaternions = np.asarray(scan.ego_quaternions, np.float64)[order]
+
+    def pose_at(self, t_ns: int, topic: str) -> np.ndarray:
+        """Ego pose `[4, 4]` at `t_ns` (`interpolate_pose`); raises (naming `topic`) more
+        than MAX_POSE_EXTRAPOLATION_S outside the messages' time range."""
+        if (
+            t_ns < self.times[0] - MAX_POSE_EXTRAPOLATION_S * 1e9
+            or t_ns > self.times[-1] + MAX_POSE_EXTRAPOLATION_S * 1e9
+        ):
+            raise McapFormatError(self.path, topic, t_ns, "no ego pose on /tf near this time")
+        return interpolate_pose(self.times, self.ego2global, t_ns)
+
+    def quaternion_at(self, t_ns: int) -> np.ndarray:
+        """Ego quaternion `[4]` (w, x, y, z) at `t_ns` (`interpolate_quaternion`)."""
+        return interpolate_quaternion(self.times, self.quaternions, t_ns)
+
+
+def _boxes_and_tracks(
+    scan: _FileScan, groups: list[dict]
+) -> tuple[dict[int, list[dict]], dict[str, list[tuple[int, np.ndarray]]]]:
+    """Boxes (`_entity_boxes`) by keyframe log time, and each instance's track: (log time,
+    global translation `[3]`) at the keyframes that have it, in time order."""
+    boxes_at: dict[int, list[dict]] = {}
+    tracks: dict[str, list[tuple[int, np.ndarray]]] = {}
+    for g in groups:
+        boxes = []
+        for update in scan.annotations.get(g["log_time"], []):
+            for entity in update.entities:
+                boxes.extend(_entity_boxes(entity))
+        boxes_at[g["log_time"]] = boxes
+        for b in boxes:
+            tracks.setdefault(b["instance"], []).append((g["log_time"], b["translation"]))
+    return boxes_at, tracks
+
+
+def _box_velocities(
+    boxes: list[dict], tracks: dict[str, list[tuple[int, np.ndarray]]], t_key: int
+) -> np.ndarray:
+    """Devkit velocities `[M, 3]` (global; NaN where unknown) of the keyframe's boxes, from
+    each instance's neighbouring keyframes on its track."""
+    velocity = np.zeros((len(boxes), 3))
+    for k, b in enumerate(boxes):
+        track = tracks[b["instance"]]
+        j = next(i for i, (t, _) in enumerate(track) if t == t_key)
+        first = track[j - 1] if j > 0 else track[j]
+        last = track[j + 1] if j + 1 < len(track) else track[j]
+        velocity[k] = devkit_velocity(
+            [first[1], last[1]],
+            [first[0] * 1e-9, last[0] * 1e-9],
+            j > 0,
+            j + 1 < len(track),
+        )
+    return velocity
+
+
+def _ground_truth(
+    boxes: list[dict], velocity: np.ndarray, bev2global: np.ndarray, instance_ids: dict
+) -> dict:
+    """The `gt_*` arrays of a frame: `gt_boxes [M, 9] float32` in the BEV frame of
+    `bev2global`, `gt_labels` / `gt_attrs` / `gt_visibility` / `gt_num_pts` /
+    `gt_instance [M] int32` (instance: index of the entity id in the file)."""
+    m = len(boxes)
+
+    def column(key: str) -> np.ndarray:
+        return np.asarray([b[key] for b in boxes], np.int32).reshape(m)
+
+    gt = global_boxes_to_bev(
+        np.asarray([b["translation"] for b in boxes]).reshape(m, 3),
+        np.asarray([b["size_wlh"] for b in boxes]).reshape(m, 3),
+        np.asarray([b["rotation"] for b in boxes]).reshape(m, 3, 3),
+        velocity,
+        bev2global,
+    )
+    return {
+        "gt_boxes": gt.astype(np.float32),
+        "gt_labels": column("label"),
+        "gt_attrs": column("attribute"),
+        "gt_visibility": column("visibility"),
+        "gt_num_pts": column("num_pts"),
+        "gt_instance": np.asarray([instance_ids[b["instance"]] for b in boxes], np.int32).reshape(
+            m
+        ),
+    }
 
 
 def _read_images(path: str, wanted: dict) -> dict:
@@ -648,7 +726,7 @@ def _entity_boxes(entity: SceneEntity) -> list[dict]:
                 "label": CLASS_NAMES.index(name),
                 "translation": np.array([p.x, p.y, p.z], np.float64),
                 "size_wlh": np.array([s.y, s.x, s.z], np.float64),
-                "rotation": _quat_xyzw_to_matrix(cube.pose.orientation),
+                "rotation": poses.quat_to_matrix(_wxyz(cube.pose.orientation)),
                 "attribute": ATTRIBUTE_NAMES.index(attr) if attr in ATTRIBUTE_NAMES else -1,
                 "visibility": int(meta.get("visibility", "0") or 0),
                 "num_pts": int(meta.get("num_lidar_pts", "0") or 0)
@@ -723,6 +801,37 @@ def _frame_transform(parent: str, child: str, T: np.ndarray, stamp_ns: int) -> F
     )
 
 
+def _annotation_entity(scene, rendered, m: int, t_key: int, sample_token: str) -> SceneEntity:
+    """The SceneEntity of box `m` of a rendered keyframe: a cube in frame 'map' (size x =
+    length) with id = the instance token and the nuScenes fields as metadata."""
+    name = CLASS_NAMES[int(rendered.label[m])]
+    attr = int(rendered.attribute[m])
+    R = poses.quat_to_matrix(poses.yaw_to_quat(float(rendered.yaw[m])))
+    T = poses.make_transform(R, rendered.translation[m])
+    wlh = rendered.size_wlh[m]
+    rgba = CLASS_RGBA[name]
+    return SceneEntity(
+        timestamp=_to_stamp(t_key),
+        frame_id="map",
+        id=_token(scene.seed, scene.name, "instance", int(rendered.instance[m])),
+        metadata=[
+            KeyValuePair(key="category", value=DETECTION_TO_CATEGORY[name]),
+            KeyValuePair(key="attribute", value=ATTRIBUTE_NAMES[attr] if attr >= 0 else ""),
+            KeyValuePair(key="visibility", value=str(int(rendered.visibility[m]))),
+            KeyValuePair(key="num_lidar_pts", value=str(int(rendered.num_lidar_pts[m]))),
+            KeyValuePair(key="num_radar_pts", value=str(int(rendered.num_radar_pts[m]))),
+            KeyValuePair(key="sample_token", value=sample_token),
+        ],
+        cubes=[
+            CubePrimitive(
+                pose=_pose_msg(T),
+                size=Vector3(x=wlh[1], y=wlh[0], z=wlh[2]),
+                color=Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
+            )
+        ],
+    )
+
+
 class SceneMcapWriter:
     """Writes one synthetic scene as an MCAP file in the SPEC 7 layout (zstd chunks)."""
 
@@ -749,9 +858,6 @@ class SceneMcapWriter:
         )
 
     def write_sample(self, k: int, rendered, jpegs: Sequence[bytes]) -> None:
-        from bevjax import geometry
-        from bevjax.data.nuscenes import _token
-
         scene, rig, case = self.scene, self.scene.rig, self.case
         t_key = rendered.lidar_time_us * 1000
         self.raw.write(
@@ -786,33 +892,7 @@ class SceneMcapWriter:
         sample_token = _token(scene.seed, scene.name, "sample", k)
         update = SceneUpdate()
         for m in range(len(rendered.instance)):
-            name = CLASS_NAMES[int(rendered.label[m])]
-            attr = int(rendered.attribute[m])
-            R = geometry.quat_to_matrix(geometry.yaw_to_quat(float(rendered.yaw[m])))
-            T = geometry.make_transform(R, rendered.translation[m])
-            wlh = rendered.size_wlh[m]
-            rgba = CLASS_RGBA[name]
-            entity = SceneEntity(
-                timestamp=_to_stamp(t_key),
-                frame_id="map",
-                id=_token(scene.seed, scene.name, "instance", int(rendered.instance[m])),
-                metadata=[
-                    KeyValuePair(key="category", value=DETECTION_TO_CATEGORY[name]),
-                    KeyValuePair(key="attribute", value=ATTRIBUTE_NAMES[attr] if attr >= 0 else ""),
-                    KeyValuePair(key="visibility", value=str(int(rendered.visibility[m]))),
-                    KeyValuePair(key="num_lidar_pts", value=str(int(rendered.num_lidar_pts[m]))),
-                    KeyValuePair(key="num_radar_pts", value=str(int(rendered.num_radar_pts[m]))),
-                    KeyValuePair(key="sample_token", value=sample_token),
-                ],
-                cubes=[
-                    CubePrimitive(
-                        pose=_pose_msg(T),
-                        size=Vector3(x=wlh[1], y=wlh[0], z=wlh[2]),
-                        color=Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3]),
-                    )
-                ],
-            )
-            update.entities.append(entity)
+            update.entities.append(_annotation_entity(scene, rendered, m, t_key, sample_token))
         self.raw.write(ANNOTATION_TOPIC, update, t_key)
 
     def close(self) -> None:
@@ -877,8 +957,6 @@ class McapDetectionWriter:
         valid: np.ndarray | None = None,
     ) -> None:
         """Write one frame's detections (`boxes [K, 9]` in the BEV frame of `bev2global`)."""
-        from bevjax import geometry
-
         boxes = np.asarray(boxes, np.float64)
         if boxes.ndim != 2 or boxes.shape[1] != 9:
             raise ValueError(f"boxes must have shape [K, 9], got {list(boxes.shape)}")
@@ -891,8 +969,8 @@ class McapDetectionWriter:
         for k in np.nonzero(keep)[0]:
             x, y, z, w, l, h, yaw = boxes[k, :7]
             name = CLASS_NAMES[int(labels[k])]
-            R = geometry.quat_to_matrix(geometry.yaw_to_quat(yaw))
-            T = bev2global @ geometry.make_transform(R, np.array([x, y, z]))
+            R = poses.quat_to_matrix(poses.yaw_to_quat(yaw))
+            T = bev2global @ poses.make_transform(R, np.array([x, y, z]))
             rgba = CLASS_RGBA[name]
             colour = Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
             entity.cubes.append(

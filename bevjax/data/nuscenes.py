@@ -28,10 +28,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
+from bevjax import poses
 from bevjax.data import splits as splits_lib
 from bevjax.data.common import (
     ATTRIBUTE_NAMES,
@@ -106,13 +107,11 @@ class _Tables:
             ) from None
 
 
-def _poses(records: list[dict]) -> np.ndarray:
+def _record_transforms(records: list[dict]) -> np.ndarray:
     """Rigid transforms `[n, 4, 4]` of records with 'rotation' (wxyz) and 'translation'."""
-    from bevjax import geometry  # main process only: geometry imports JAX
-
     q = np.asarray([r["rotation"] for r in records], np.float64).reshape(-1, 4)
     t = np.asarray([r["translation"] for r in records], np.float64).reshape(-1, 3)
-    return geometry.make_transform(geometry.quat_to_matrix(q), t)
+    return poses.make_transform(poses.quat_to_matrix(q), t)
 
 
 class NuScenesSource:
@@ -181,11 +180,53 @@ def _index_frames(
     cameras: tuple[str, ...],
     can_bus_layout: str,
 ) -> list[dict]:
-    from bevjax import geometry  # main process only
+    """The frames of the chosen scenes (scenes by name, samples along `sample.next`).
 
+    Each is the module docstring's frame without `images`, plus `image_paths` and
+    `image_hw` (what `NuScenesSource[i]` reads, in a worker).
+    """
     all_scenes = sorted(tables.rows["scene"], key=lambda s: s["name"])
     scene_index = {s["token"]: i for i, s in enumerate(all_scenes)}
-    names = [s["name"] for s in all_scenes]
+    chosen = _chosen_scene_names(tables, root, version, split, [s["name"] for s in all_scenes])
+    lookups = _Lookups(tables)
+    frames: list[dict] = []
+    ego_quaternions: list[list[float]] = []  # (w, x, y, z) of each frame's LIDAR_TOP ego_pose
+    for scene in all_scenes:
+        if scene["name"] not in chosen:
+            continue
+        scene_start = None
+        for token, sample in _scene_samples(tables, scene):
+            t_sample = 1e-6 * sample["timestamp"]
+            scene_start = t_sample if scene_start is None else scene_start
+            frame, ego_quaternion = _keyframe(
+                lookups,
+                token,
+                np.float64(t_sample - scene_start),
+                np.int32(scene_index[scene["token"]]),
+                root,
+                bev_frame,
+                cameras,
+            )
+            frames.append(frame)
+            ego_quaternions.append(ego_quaternion)
+    if frames:
+        can_bus = can_bus_in_layout(
+            can_bus_layout,
+            bev2global=np.stack([f["bev2global"] for f in frames]),
+            timestamps=np.asarray([f["timestamp"] for f in frames]),
+            scene_ids=np.asarray([f["scene_id"] for f in frames]),
+            ego_translations=np.stack([f["ego_translation"] for f in frames]),
+            ego_quaternions_wxyz=np.asarray(ego_quaternions, np.float64).reshape(-1, 4),
+        )
+        for f, c in zip(frames, can_bus, strict=True):
+            f["can_bus"] = c
+    return frames
+
+
+def _chosen_scene_names(
+    tables: _Tables, root: str, version: str, split: str | None, names: list[str]
+) -> set[str]:
+    """Names of the scenes in `split` (all of `names` when None); an empty split raises."""
     chosen = set(
         names if split is None else splits_lib.split_scene_names(root, version, split, names)
     )
@@ -193,8 +234,121 @@ def _index_frames(
         raise DataFormatError(
             f"split {split!r} of {tables.dir} selects no scene present in scene.json"
         )
+    return chosen
 
-    # Key-frame sample_data of every (sample, channel).
+
+def _scene_samples(tables: _Tables, scene: dict) -> Iterator[tuple[str, dict]]:
+    """(token, record) of the scene's samples, from `first_sample_token` along `next`."""
+    token = scene["first_sample_token"]
+    referrer = f"scene {scene['token']} ({scene['name']}) first_sample_token"
+    while token:
+        sample = tables.get("sample", token, referrer=referrer)
+        yield token, sample
+        referrer = f"sample {token} next"
+        token = sample["next"]
+
+
+class _Lookups:
+    """What the frames look up by token, built once from the tables.
+
+    Key-frame sample_data by (sample, channel), annotations by sample, the detection label
+    (-1: none) and index of each instance, the attribute index (-1: not one of
+    ATTRIBUTE_NAMES) of each attribute, and the sensor -> ego pose `[4, 4]` of each
+    calibrated sensor (on first use).
+    """
+
+    def __init__(self, tables: _Tables):
+        self.tables = tables
+        self.keyframes = _keyframe_sample_data(tables)
+        self.annotations: dict[str, list[dict]] = {}
+        for ann in tables.rows["sample_annotation"]:
+            self.annotations.setdefault(ann["sample_token"], []).append(ann)
+        self.instance_index = {r["token"]: i for i, r in enumerate(tables.rows["instance"])}
+        self.attribute_index = {}
+        for attr in tables.rows["attribute"]:
+            self.attribute_index[attr["token"]] = (
+                ATTRIBUTE_NAMES.index(attr["name"]) if attr["name"] in ATTRIBUTE_NAMES else -1
+            )
+        self.label_of_instance: dict[str, int] = {}
+        for inst in tables.rows["instance"]:
+            cat = tables.get(
+                "category", inst["category_token"], referrer=f"instance {inst['token']}"
+            )
+            det = CATEGORY_TO_DETECTION.get(cat["name"])
+            self.label_of_instance[inst["token"]] = -1 if det is None else CLASS_NAMES.index(det)
+        self._sensor_pose: dict[str, np.ndarray] = {}  # calibrated_sensor token -> [4, 4]
+
+    def sample_time(self, token: str, referrer: str) -> float:
+        """Seconds (the sample record's microseconds)."""
+        return 1e-6 * self.tables.get("sample", token, referrer=referrer)["timestamp"]
+
+    def calibration(self, token: str, referrer: str) -> tuple[dict, np.ndarray]:
+        """The calibrated_sensor record and its sensor -> ego transform `[4, 4]`."""
+        record = self.tables.get("calibrated_sensor", token, referrer=referrer)
+        if token not in self._sensor_pose:
+            self._sensor_pose[token] = _record_transforms([record])[0]
+        return record, self._sensor_pose[token]
+
+    def sensor_sample_data(self, token: str, cameras: tuple[str, ...]) -> list[dict]:
+        """Key-frame sample_data of sample `token`: LIDAR_TOP, then `cameras` in order."""
+        sds = []
+        for channel in (LIDAR_NAME, *cameras):
+            sd = self.keyframes.get((token, channel))
+            if sd is None:
+                raise DataFormatError(
+                    f"{self.tables.path('sample_data')}: sample {token} has no key-frame "
+                    f"{channel} record"
+                )
+            sds.append(sd)
+        return sds
+
+    def detection_annotations(self, token: str) -> list[dict]:
+        """Annotations of sample `token` whose instance has a detection class."""
+        anns = []
+        for a in self.annotations.get(token, []):
+            if a["instance_token"] not in self.label_of_instance:
+                self.tables.get(
+                    "instance", a["instance_token"], referrer=f"sample_annotation {a['token']}"
+                )
+            if self.label_of_instance[a["instance_token"]] >= 0:
+                anns.append(a)
+        return anns
+
+    def velocity(self, ann: dict, ref: str) -> np.ndarray:
+        """Devkit velocity `[3]` (global; NaN where unknown) from the `prev` / `next` boxes."""
+        first = (
+            self.tables.get("sample_annotation", ann["prev"], referrer=ref + " prev")
+            if ann["prev"]
+            else ann
+        )
+        last = (
+            self.tables.get("sample_annotation", ann["next"], referrer=ref + " next")
+            if ann["next"]
+            else ann
+        )
+        return devkit_velocity(
+            [first["translation"], last["translation"]],
+            [
+                self.sample_time(first["sample_token"], ref),
+                self.sample_time(last["sample_token"], ref),
+            ],
+            bool(ann["prev"]),
+            bool(ann["next"]),
+        )
+
+    def attribute(self, ann: dict, ref: str) -> int:
+        """Index in ATTRIBUTE_NAMES of the annotation's last known attribute, else -1."""
+        index = -1
+        for attr_token in ann.get("attribute_tokens", []):
+            if attr_token not in self.attribute_index:
+                self.tables.get("attribute", attr_token, referrer=ref)
+            if self.attribute_index[attr_token] >= 0:
+                index = self.attribute_index[attr_token]
+        return index
+
+
+def _keyframe_sample_data(tables: _Tables) -> dict[tuple[str, str], dict]:
+    """Key-frame sample_data records by (sample token, sensor channel)."""
     channel_of_cs = {}
     for cs in tables.rows["calibrated_sensor"]:
         sensor = tables.get(
@@ -209,179 +363,120 @@ def _index_frames(
         if cs_token not in channel_of_cs:
             tables.get("calibrated_sensor", cs_token, referrer=f"sample_data {sd['token']}")
         keyframes[(sd["sample_token"], channel_of_cs[cs_token])] = sd
-    annotations: dict[str, list[dict]] = {}
-    for ann in tables.rows["sample_annotation"]:
-        annotations.setdefault(ann["sample_token"], []).append(ann)
-    instance_index = {r["token"]: i for i, r in enumerate(tables.rows["instance"])}
-    attribute_index = {}
-    for attr in tables.rows["attribute"]:
-        attribute_index[attr["token"]] = (
-            ATTRIBUTE_NAMES.index(attr["name"]) if attr["name"] in ATTRIBUTE_NAMES else -1
+    return keyframes
+
+
+def _keyframe(
+    lookups: _Lookups,
+    token: str,
+    timestamp: np.float64,
+    scene_id: np.int32,
+    root: str,
+    bev_frame: str,
+    cameras: tuple[str, ...],
+) -> tuple[dict, list[float]]:
+    """Frame of sample `token` (no `can_bus` yet) and its LIDAR_TOP ego_pose quaternion."""
+    tables = lookups.tables
+    sds = lookups.sensor_sample_data(token, cameras)
+    # Ego poses at the LiDAR time and at each camera's own time, in one batch.
+    ego_records = [
+        tables.get("ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}")
+        for sd in sds
+    ]
+    ego2global = _record_transforms(ego_records)
+    lidar_sd = sds[0]
+    _, lidar2ego = lookups.calibration(
+        lidar_sd["calibrated_sensor_token"], f"sample_data {lidar_sd['token']}"
+    )
+    bev2global = ego2global[0] @ lidar2ego if bev_frame == "lidar" else ego2global[0]
+    lidar2img, paths, hws = _camera_projections(
+        lookups, sds[1:], ego2global[1:], bev2global, root, cameras
+    )
+    gt = _ground_truth(lookups, lookups.detection_annotations(token), bev2global)
+    frame = {
+        "lidar2img": lidar2img.astype(np.float32),
+        "bev2global": bev2global,
+        "timestamp": timestamp,
+        "scene_id": scene_id,
+        "sample_token": token,
+        "ego_translation": ego2global[0, :3, 3].copy(),  # the record's, verbatim
+        **gt,
+        "image_paths": paths,
+        "image_hw": hws,
+    }
+    return frame, ego_records[0]["rotation"]
+
+
+def _camera_projections(
+    lookups: _Lookups,
+    camera_sds: list[dict],
+    ego2global: np.ndarray,
+    bev2global: np.ndarray,
+    root: str,
+    cameras: tuple[str, ...],
+) -> tuple[np.ndarray, list[str], list[tuple[int, int] | None]]:
+    """`lidar2img [N, 4, 4] float64` (BEV frame -> pixels), image paths and (H, W) or None.
+
+    `ego2global [N, 4, 4]` are the ego poses at each camera's own timestamp.
+    """
+    tables = lookups.tables
+    global2bev = poses.invert_transform(bev2global)
+    Ks, cam2bev, paths, hws = [], [], [], []
+    for c, (cam, sd) in enumerate(zip(cameras, camera_sds, strict=True)):
+        cs, cam2ego = lookups.calibration(
+            sd["calibrated_sensor_token"], f"sample_data {sd['token']}"
         )
-    label_of_instance: dict[str, int] = {}
-    for inst in tables.rows["instance"]:
-        cat = tables.get("category", inst["category_token"], referrer=f"instance {inst['token']}")
-        det = CATEGORY_TO_DETECTION.get(cat["name"])
-        label_of_instance[inst["token"]] = -1 if det is None else CLASS_NAMES.index(det)
-
-    def sample_time(token: str, referrer: str) -> float:
-        return 1e-6 * tables.get("sample", token, referrer=referrer)["timestamp"]
-
-    sensor_pose: dict[str, np.ndarray] = {}  # calibrated_sensor token -> sensor -> ego
-
-    def calibration(token: str, referrer: str) -> tuple[dict, np.ndarray]:
-        record = tables.get("calibrated_sensor", token, referrer=referrer)
-        if token not in sensor_pose:
-            sensor_pose[token] = _poses([record])[0]
-        return record, sensor_pose[token]
-
-    frames: list[dict] = []
-    ego_quaternions: list[list[float]] = []  # (w, x, y, z) of each frame's LIDAR_TOP ego_pose
-    for scene in all_scenes:
-        if scene["name"] not in chosen:
-            continue
-        token = scene["first_sample_token"]
-        scene_start = None
-        referrer = f"scene {scene['token']} ({scene['name']}) first_sample_token"
-        while token:
-            sample = tables.get("sample", token, referrer=referrer)
-            t_sample = 1e-6 * sample["timestamp"]
-            scene_start = t_sample if scene_start is None else scene_start
-            lidar_sd = keyframes.get((token, LIDAR_NAME))
-            if lidar_sd is None:
-                raise DataFormatError(
-                    f"{tables.path('sample_data')}: sample {token} has no key-frame "
-                    f"{LIDAR_NAME} record"
-                )
-            sds = [lidar_sd]
-            for cam in cameras:
-                sd = keyframes.get((token, cam))
-                if sd is None:
-                    raise DataFormatError(
-                        f"{tables.path('sample_data')}: sample {token} has no key-frame "
-                        f"{cam} record"
-                    )
-                sds.append(sd)
-            # Ego poses at the LiDAR time and at each camera's own time, in one batch.
-            ego_records = [
-                tables.get("ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}")
-                for sd in sds
-            ]
-            ego2global = _poses(ego_records)
-            _, lidar2ego = calibration(
-                lidar_sd["calibrated_sensor_token"], f"sample_data {lidar_sd['token']}"
+        K = np.asarray(tables.field("calibrated_sensor", cs, "camera_intrinsic"), np.float64)
+        if K.shape != (3, 3):
+            raise DataFormatError(
+                f"{tables.path('calibrated_sensor')}: record {cs['token']} ({cam}) has "
+                f"camera_intrinsic of shape {list(K.shape)}, expected [3, 3]"
             )
-            bev2global = ego2global[0] @ lidar2ego if bev_frame == "lidar" else ego2global[0]
-            global2bev = geometry.invert_transform(bev2global)
-            Ks, cam2bev, paths, hws = [], [], [], []
-            for c, (cam, sd) in enumerate(zip(cameras, sds[1:], strict=True)):
-                cs, cam2ego = calibration(
-                    sd["calibrated_sensor_token"], f"sample_data {sd['token']}"
-                )
-                K = np.asarray(
-                    tables.field("calibrated_sensor", cs, "camera_intrinsic"), np.float64
-                )
-                if K.shape != (3, 3):
-                    raise DataFormatError(
-                        f"{tables.path('calibrated_sensor')}: record {cs['token']} ({cam}) has "
-                        f"camera_intrinsic of shape {list(K.shape)}, expected [3, 3]"
-                    )
-                Ks.append(K)
-                cam2bev.append(global2bev @ ego2global[1 + c] @ cam2ego)
-                paths.append(os.path.join(root, sd["filename"]))
-                hws.append((int(sd["height"]), int(sd["width"])) if sd.get("height") else None)
-            lidar2img = geometry.lidar2img_from_calibration(np.stack(Ks), np.stack(cam2bev))
+        Ks.append(K)
+        cam2bev.append(global2bev @ ego2global[c] @ cam2ego)
+        paths.append(os.path.join(root, sd["filename"]))
+        hws.append((int(sd["height"]), int(sd["width"])) if sd.get("height") else None)
+    lidar2img = poses.lidar2img_from_calibration(np.stack(Ks), np.stack(cam2bev))
+    return lidar2img, paths, hws
 
-            anns = []
-            for a in annotations.get(token, []):
-                if a["instance_token"] not in label_of_instance:
-                    tables.get(
-                        "instance", a["instance_token"], referrer=f"sample_annotation {a['token']}"
-                    )
-                if label_of_instance[a["instance_token"]] >= 0:  # a detection class
-                    anns.append(a)
-            num = len(anns)
-            translation = np.zeros((num, 3))
-            size = np.zeros((num, 3))
-            rotation = np.zeros((num, 3, 3))
-            velocity = np.zeros((num, 3))
-            labels = np.zeros(num, np.int32)
-            attrs = np.full(num, -1, np.int32)
-            vis = np.zeros(num, np.int32)
-            num_pts = np.zeros(num, np.int32)
-            inst = np.zeros(num, np.int32)
-            if num:
-                quats = np.asarray([ann["rotation"] for ann in anns], np.float64)
-                rotation = geometry.quat_to_matrix(quats)
-            for m, ann in enumerate(anns):
-                ref = f"sample_annotation {ann['token']}"
-                translation[m] = ann["translation"]
-                size[m] = ann["size"]
-                first = (
-                    tables.get("sample_annotation", ann["prev"], referrer=ref + " prev")
-                    if ann["prev"]
-                    else ann
-                )
-                last = (
-                    tables.get("sample_annotation", ann["next"], referrer=ref + " next")
-                    if ann["next"]
-                    else ann
-                )
-                velocity[m] = devkit_velocity(
-                    [first["translation"], last["translation"]],
-                    [
-                        sample_time(first["sample_token"], ref),
-                        sample_time(last["sample_token"], ref),
-                    ],
-                    bool(ann["prev"]),
-                    bool(ann["next"]),
-                )
-                labels[m] = label_of_instance[ann["instance_token"]]
-                inst[m] = instance_index[ann["instance_token"]]
-                for attr_token in ann.get("attribute_tokens", []):
-                    if attr_token not in attribute_index:
-                        tables.get("attribute", attr_token, referrer=ref)
-                    if attribute_index[attr_token] >= 0:
-                        attrs[m] = attribute_index[attr_token]
-                if ann.get("visibility_token"):
-                    vis[m] = int(
-                        tables.get("visibility", ann["visibility_token"], referrer=ref)["token"]
-                    )
-                num_pts[m] = int(ann.get("num_lidar_pts", 0)) + int(ann.get("num_radar_pts", 0))
-            boxes = global_boxes_to_bev(translation, size, rotation, velocity, bev2global)
-            frames.append(
-                {
-                    "lidar2img": lidar2img.astype(np.float32),
-                    "bev2global": bev2global,
-                    "timestamp": np.float64(t_sample - scene_start),
-                    "scene_id": np.int32(scene_index[scene["token"]]),
-                    "sample_token": token,
-                    "ego_translation": ego2global[0, :3, 3].copy(),  # the record's, verbatim
-                    "gt_boxes": boxes.astype(np.float32),
-                    "gt_labels": labels,
-                    "gt_attrs": attrs,
-                    "gt_visibility": vis,
-                    "gt_num_pts": num_pts,
-                    "gt_instance": inst,
-                    "image_paths": paths,
-                    "image_hw": hws,
-                }
-            )
-            ego_quaternions.append(ego_records[0]["rotation"])
-            referrer = f"sample {token} next"
-            token = sample["next"]
-    if frames:
-        can_bus = can_bus_in_layout(
-            can_bus_layout,
-            bev2global=np.stack([f["bev2global"] for f in frames]),
-            timestamps=np.asarray([f["timestamp"] for f in frames]),
-            scene_ids=np.asarray([f["scene_id"] for f in frames]),
-            ego_translations=np.stack([f["ego_translation"] for f in frames]),
-            ego_quaternions_wxyz=np.asarray(ego_quaternions, np.float64).reshape(-1, 4),
-        )
-        for f, c in zip(frames, can_bus, strict=True):
-            f["can_bus"] = c
-    return frames
+
+def _ground_truth(lookups: _Lookups, anns: list[dict], bev2global: np.ndarray) -> dict:
+    """The `gt_*` arrays of a frame: `gt_boxes [M, 9] float32` in the BEV frame of
+    `bev2global`, `gt_labels` / `gt_attrs` / `gt_visibility` / `gt_num_pts` /
+    `gt_instance [M] int32`."""
+    tables = lookups.tables
+    num = len(anns)
+    translation = np.zeros((num, 3))
+    size = np.zeros((num, 3))
+    rotation = np.zeros((num, 3, 3))
+    velocity = np.zeros((num, 3))
+    labels = np.zeros(num, np.int32)
+    attrs = np.full(num, -1, np.int32)
+    vis = np.zeros(num, np.int32)
+    num_pts = np.zeros(num, np.int32)
+    inst = np.zeros(num, np.int32)
+    if num:
+        rotation = poses.quat_to_matrix(np.asarray([a["rotation"] for a in anns], np.float64))
+    for m, ann in enumerate(anns):
+        ref = f"sample_annotation {ann['token']}"
+        translation[m] = ann["translation"]
+        size[m] = ann["size"]
+        velocity[m] = lookups.velocity(ann, ref)
+        labels[m] = lookups.label_of_instance[ann["instance_token"]]
+        inst[m] = lookups.instance_index[ann["instance_token"]]
+        attrs[m] = lookups.attribute(ann, ref)
+        if ann.get("visibility_token"):
+            vis[m] = int(tables.get("visibility", ann["visibility_token"], referrer=ref)["token"])
+        num_pts[m] = int(ann.get("num_lidar_pts", 0)) + int(ann.get("num_radar_pts", 0))
+    boxes = global_boxes_to_bev(translation, size, rotation, velocity, bev2global)
+    return {
+        "gt_boxes": boxes.astype(np.float32),
+        "gt_labels": labels,
+        "gt_attrs": attrs,
+        "gt_visibility": vis,
+        "gt_num_pts": num_pts,
+        "gt_instance": inst,
+    }
 
 
 # ------------------------------------------------------------------ writing
@@ -404,12 +499,6 @@ def write_sample_images(root: str, scene, rendered, jpegs: Sequence[bytes]) -> N
             f.write(data)
 
 
-def _quat(R: np.ndarray) -> list[float]:
-    from bevjax import geometry
-
-    return geometry.matrix_to_quat(R).tolist()
-
-
 def write_tables(root: str, version: str, results: Sequence[dict]) -> None:
     """Write the twelve nuScenes tables of rendered synthetic scenes to `root/version/`.
 
@@ -418,9 +507,22 @@ def write_tables(root: str, version: str, results: Sequence[dict]) -> None:
     calibrated sensor and key-frame sample_data records (so the LiDAR-frame path works)
     but no point-cloud files.
     """
-    from bevjax import geometry
-
     out = {t: [] for t in TABLES}
+    vocabulary = _vocabulary_rows(out)
+    for result in results:
+        _scene_rows(out, vocabulary, result["scene"], result["samples"])
+    os.makedirs(os.path.join(root, version), exist_ok=True)
+    for table, rows in out.items():
+        with open(os.path.join(root, version, f"{table}.json"), "w") as f:
+            json.dump(rows, f)
+
+
+def _vocabulary_rows(out: dict[str, list[dict]]) -> dict[str, dict[str, str]]:
+    """Append the sensor, category, attribute and visibility rows that all scenes share.
+
+    Returns their tokens: {'sensor': channel -> token, 'category': detection class ->
+    token, 'attribute': attribute name -> token}.
+    """
     sensors = {name: _token("sensor", name) for name in (*CAMERA_NAMES, LIDAR_NAME)}
     for name, token in sensors.items():
         out["sensor"].append(
@@ -449,146 +551,192 @@ def write_tables(root: str, version: str, results: Sequence[dict]) -> None:
                 "description": f"visibility of whole object is {text}",
             }
         )
+    return {"sensor": sensors, "category": categories, "attribute": attributes}
 
-    for result in results:
-        scene, samples = result["scene"], result["samples"]
-        key = (scene["seed"], scene["name"])
-        rig = scene["rig"]
-        log_token = _token(*key, "log")
-        out["log"].append(
+
+def _scene_rows(
+    out: dict[str, list[dict]], vocabulary: dict[str, dict[str, str]], scene: dict, samples
+) -> None:
+    """Append the log, calibrated_sensor and scene rows of one scene, then the sample,
+    ego_pose, sample_data, sample_annotation and instance rows of its keyframes."""
+    key = (scene["seed"], scene["name"])
+    log_token = _token(*key, "log")
+    out["log"].append(
+        {
+            "token": log_token,
+            "logfile": scene["name"],
+            "vehicle": "synthetic",
+            "date_captured": "2018-08-01",
+            "location": "synthetic-city",
+        }
+    )
+    cs_tokens = _calibrated_sensor_rows(out, key, scene, vocabulary["sensor"])
+    sample_tokens = [_token(*key, "sample", k) for k in range(len(samples))]
+    scene_token = _token(*key, "scene")
+    out["scene"].append(
+        {
+            "token": scene_token,
+            "log_token": log_token,
+            "nbr_samples": len(samples),
+            "first_sample_token": sample_tokens[0],
+            "last_sample_token": sample_tokens[-1],
+            "name": scene["name"],
+            "description": "synthetic",
+        }
+    )
+    # The last row of each sensor channel / object, whose `next` the following one sets.
+    prev_sd: dict[str, dict] = {}
+    prev_ann: dict[int, dict] = {}
+    instances: dict[int, dict] = {}
+    h, w = scene["rig"]["image_hw"]
+    for k, rs in enumerate(samples):
+        out["sample"].append(
             {
-                "token": log_token,
-                "logfile": scene["name"],
-                "vehicle": "synthetic",
-                "date_captured": "2018-08-01",
-                "location": "synthetic-city",
+                "token": sample_tokens[k],
+                "timestamp": rs.lidar_time_us,
+                "prev": sample_tokens[k - 1] if k > 0 else "",
+                "next": sample_tokens[k + 1] if k + 1 < len(samples) else "",
+                "scene_token": scene_token,
             }
         )
-        cs_tokens = {}
-        for c, cam in enumerate(CAMERA_NAMES):
-            cs_tokens[cam] = _token(*key, "cs", cam)
-            pose = rig["cam2ego"][c]
-            out["calibrated_sensor"].append(
-                {
-                    "token": cs_tokens[cam],
-                    "sensor_token": sensors[cam],
-                    "translation": pose[:3, 3].tolist(),
-                    "rotation": _quat(pose[:3, :3]),
-                    "camera_intrinsic": rig["K"][c].tolist(),
-                }
-            )
-        cs_tokens[LIDAR_NAME] = _token(*key, "cs", LIDAR_NAME)
-        lidar2ego = scene["lidar2ego"]
+        _sample_data_rows(
+            out, key, k, rs, scene["name"], sample_tokens[k], cs_tokens, (h, w), prev_sd
+        )
+        _annotation_rows(out, key, k, rs, sample_tokens[k], vocabulary, prev_ann, instances)
+    out["instance"].extend(instances[i] for i in sorted(instances))
+
+
+def _calibrated_sensor_rows(
+    out: dict[str, list[dict]], key: tuple, scene: dict, sensors: dict[str, str]
+) -> dict[str, str]:
+    """Append the scene's calibrated_sensor rows (cameras, then the LiDAR without
+    intrinsics); returns their tokens by channel."""
+    rig = scene["rig"]
+    cs_tokens = {}
+    for c, cam in enumerate(CAMERA_NAMES):
+        cs_tokens[cam] = _token(*key, "cs", cam)
+        pose = rig["cam2ego"][c]
         out["calibrated_sensor"].append(
             {
-                "token": cs_tokens[LIDAR_NAME],
-                "sensor_token": sensors[LIDAR_NAME],
-                "translation": lidar2ego[:3, 3].tolist(),
-                "rotation": _quat(lidar2ego[:3, :3]),
-                "camera_intrinsic": [],
+                "token": cs_tokens[cam],
+                "sensor_token": sensors[cam],
+                "translation": pose[:3, 3].tolist(),
+                "rotation": poses.matrix_to_quat(pose[:3, :3]).tolist(),
+                "camera_intrinsic": rig["K"][c].tolist(),
             }
         )
-        sample_tokens = [_token(*key, "sample", k) for k in range(len(samples))]
-        scene_token = _token(*key, "scene")
-        out["scene"].append(
+    cs_tokens[LIDAR_NAME] = _token(*key, "cs", LIDAR_NAME)
+    lidar2ego = scene["lidar2ego"]
+    out["calibrated_sensor"].append(
+        {
+            "token": cs_tokens[LIDAR_NAME],
+            "sensor_token": sensors[LIDAR_NAME],
+            "translation": lidar2ego[:3, 3].tolist(),
+            "rotation": poses.matrix_to_quat(lidar2ego[:3, :3]).tolist(),
+            "camera_intrinsic": [],
+        }
+    )
+    return cs_tokens
+
+
+def _sample_data_rows(
+    out: dict[str, list[dict]],
+    key: tuple,
+    k: int,
+    rs,
+    scene_name: str,
+    sample_token: str,
+    cs_tokens: dict[str, str],
+    image_hw: tuple[int, int],
+    prev_sd: dict[str, dict],
+) -> None:
+    """Append the ego_pose and key-frame sample_data rows of keyframe `k` (LiDAR, then
+    cameras at their own times), linking each channel's `prev` / `next`."""
+    h, w = image_hw
+    channels = [(LIDAR_NAME, rs.lidar_time_us, rs.lidar_ego2global, None)]
+    for c, cam in enumerate(CAMERA_NAMES):
+        fname = image_filename(scene_name, cam, rs.camera_times_us[c])
+        channels.append((cam, rs.camera_times_us[c], rs.camera_ego2global[c], fname))
+    for channel, time_us, pose, fname in channels:
+        sd_token = _token(*key, "sd", k, channel)
+        ep_token = _token(*key, "ego_pose", k, channel)
+        out["ego_pose"].append(
             {
-                "token": scene_token,
-                "log_token": log_token,
-                "nbr_samples": len(samples),
-                "first_sample_token": sample_tokens[0],
-                "last_sample_token": sample_tokens[-1],
-                "name": scene["name"],
-                "description": "synthetic",
+                "token": ep_token,
+                "timestamp": time_us,
+                "rotation": poses.matrix_to_quat(pose[:3, :3]).tolist(),
+                "translation": pose[:3, 3].tolist(),
             }
         )
-        prev_sd = {}
-        prev_ann: dict[int, dict] = {}
-        instances: dict[int, dict] = {}
-        h, w = rig["image_hw"]
-        for k, rs in enumerate(samples):
-            out["sample"].append(
-                {
-                    "token": sample_tokens[k],
-                    "timestamp": rs.lidar_time_us,
-                    "prev": sample_tokens[k - 1] if k > 0 else "",
-                    "next": sample_tokens[k + 1] if k + 1 < len(samples) else "",
-                    "scene_token": scene_token,
-                }
-            )
-            channels = [(LIDAR_NAME, rs.lidar_time_us, rs.lidar_ego2global, None)]
-            for c, cam in enumerate(CAMERA_NAMES):
-                fname = image_filename(scene["name"], cam, rs.camera_times_us[c])
-                channels.append((cam, rs.camera_times_us[c], rs.camera_ego2global[c], fname))
-            for channel, time_us, pose, fname in channels:
-                sd_token = _token(*key, "sd", k, channel)
-                ep_token = _token(*key, "ego_pose", k, channel)
-                out["ego_pose"].append(
-                    {
-                        "token": ep_token,
-                        "timestamp": time_us,
-                        "rotation": _quat(pose[:3, :3]),
-                        "translation": pose[:3, 3].tolist(),
-                    }
-                )
-                is_cam = fname is not None
-                record = {
-                    "token": sd_token,
-                    "sample_token": sample_tokens[k],
-                    "ego_pose_token": ep_token,
-                    "calibrated_sensor_token": cs_tokens[channel],
-                    "timestamp": time_us,
-                    "fileformat": "jpg" if is_cam else "pcd",
-                    "is_key_frame": True,
-                    "height": h if is_cam else 0,
-                    "width": w if is_cam else 0,
-                    "filename": fname
-                    if is_cam
-                    else f"samples/{LIDAR_NAME}/{scene['name']}__{LIDAR_NAME}__{time_us}.pcd.bin",
-                    "prev": prev_sd[channel]["token"] if channel in prev_sd else "",
-                    "next": "",
-                }
-                if channel in prev_sd:
-                    prev_sd[channel]["next"] = sd_token
-                prev_sd[channel] = record
-                out["sample_data"].append(record)
-            # Boxes only yaw: their quaternions directly, with w >= 0 as matrix_to_quat gives.
-            yaw_quats = geometry.yaw_to_quat(np.asarray(rs.yaw, np.float64)).reshape(-1, 4)
-            yaw_quats *= np.where(yaw_quats[:, :1] < 0, -1.0, 1.0)
-            for m in range(len(rs.instance)):
-                obj = int(rs.instance[m])
-                ann_token = _token(*key, "ann", k, obj)
-                inst_token = _token(*key, "instance", obj)
-                attr = int(rs.attribute[m])
-                record = {
-                    "token": ann_token,
-                    "sample_token": sample_tokens[k],
-                    "instance_token": inst_token,
-                    "visibility_token": str(int(rs.visibility[m])),
-                    "attribute_tokens": [attributes[ATTRIBUTE_NAMES[attr]]] if attr >= 0 else [],
-                    "translation": rs.translation[m].tolist(),
-                    "size": rs.size_wlh[m].tolist(),
-                    "rotation": yaw_quats[m].tolist(),
-                    "prev": prev_ann[obj]["token"] if obj in prev_ann else "",
-                    "next": "",
-                    "num_lidar_pts": int(rs.num_lidar_pts[m]),
-                    "num_radar_pts": int(rs.num_radar_pts[m]),
-                }
-                if obj in prev_ann:
-                    prev_ann[obj]["next"] = ann_token
-                prev_ann[obj] = record
-                out["sample_annotation"].append(record)
-                if obj not in instances:
-                    instances[obj] = {
-                        "token": inst_token,
-                        "category_token": categories[CLASS_NAMES[int(rs.label[m])]],
-                        "nbr_annotations": 0,
-                        "first_annotation_token": ann_token,
-                        "last_annotation_token": ann_token,
-                    }
-                instances[obj]["nbr_annotations"] += 1
-                instances[obj]["last_annotation_token"] = ann_token
-        out["instance"].extend(instances[i] for i in sorted(instances))
-    os.makedirs(os.path.join(root, version), exist_ok=True)
-    for table, rows in out.items():
-        with open(os.path.join(root, version, f"{table}.json"), "w") as f:
-            json.dump(rows, f)
+        is_cam = fname is not None
+        record = {
+            "token": sd_token,
+            "sample_token": sample_token,
+            "ego_pose_token": ep_token,
+            "calibrated_sensor_token": cs_tokens[channel],
+            "timestamp": time_us,
+            "fileformat": "jpg" if is_cam else "pcd",
+            "is_key_frame": True,
+            "height": h if is_cam else 0,
+            "width": w if is_cam else 0,
+            "filename": fname
+            if is_cam
+            else f"samples/{LIDAR_NAME}/{scene_name}__{LIDAR_NAME}__{time_us}.pcd.bin",
+            "prev": prev_sd[channel]["token"] if channel in prev_sd else "",
+            "next": "",
+        }
+        if channel in prev_sd:
+            prev_sd[channel]["next"] = sd_token
+        prev_sd[channel] = record
+        out["sample_data"].append(record)
+
+
+def _annotation_rows(
+    out: dict[str, list[dict]],
+    key: tuple,
+    k: int,
+    rs,
+    sample_token: str,
+    vocabulary: dict[str, dict[str, str]],
+    prev_ann: dict[int, dict],
+    instances: dict[int, dict],
+) -> None:
+    """Append the sample_annotation rows of keyframe `k`, linking each object's `prev` /
+    `next`, and count them into `instances` (object id -> instance row)."""
+    # Boxes only yaw: their quaternions directly, with w >= 0 as matrix_to_quat gives.
+    yaw_quats = poses.yaw_to_quat(np.asarray(rs.yaw, np.float64)).reshape(-1, 4)
+    yaw_quats *= np.where(yaw_quats[:, :1] < 0, -1.0, 1.0)
+    attributes, categories = vocabulary["attribute"], vocabulary["category"]
+    for m in range(len(rs.instance)):
+        obj = int(rs.instance[m])
+        ann_token = _token(*key, "ann", k, obj)
+        inst_token = _token(*key, "instance", obj)
+        attr = int(rs.attribute[m])
+        record = {
+            "token": ann_token,
+            "sample_token": sample_token,
+            "instance_token": inst_token,
+            "visibility_token": str(int(rs.visibility[m])),
+            "attribute_tokens": [attributes[ATTRIBUTE_NAMES[attr]]] if attr >= 0 else [],
+            "translation": rs.translation[m].tolist(),
+            "size": rs.size_wlh[m].tolist(),
+            "rotation": yaw_quats[m].tolist(),
+            "prev": prev_ann[obj]["token"] if obj in prev_ann else "",
+            "next": "",
+            "num_lidar_pts": int(rs.num_lidar_pts[m]),
+            "num_radar_pts": int(rs.num_radar_pts[m]),
+        }
+        if obj in prev_ann:
+            prev_ann[obj]["next"] = ann_token
+        prev_ann[obj] = record
+        out["sample_annotation"].append(record)
+        if obj not in instances:
+            instances[obj] = {
+                "token": inst_token,
+                "category_token": categories[CLASS_NAMES[int(rs.label[m])]],
+                "nbr_annotations": 0,
+                "first_annotation_token": ann_token,
+                "last_annotation_token": ann_token,
+            }
+        instances[obj]["nbr_annotations"] += 1
+        instances[obj]["last_annotation_token"] = ann_token

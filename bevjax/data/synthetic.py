@@ -4,7 +4,7 @@ One *scene* is a road (a centreline of straight and curved pieces, four lanes, p
 strips and sidewalks, side streets with pedestrian crossings) with objects of the ten
 nuScenes classes on it, and an ego vehicle driving in the right-hand lane at 0-15 m/s.
 Keyframes come at 2 Hz; each of the six cameras of the nuScenes-like rig (SPEC 7,
-`geometry.nuscenes_like_rig`) fires at its own small time offset from the keyframe (the
+`poses.nuscenes_like_rig`) fires at its own small time offset from the keyframe (the
 "LiDAR" time), so the ego pose differs per camera as in nuScenes.
 
 Rendering (opencv, per camera):
@@ -41,7 +41,8 @@ from collections.abc import Callable, Sequence
 import cv2
 import numpy as np
 
-from bevjax import geometry
+from bevjax import geometry, poses
+from bevjax.constants import PC_RANGE
 from bevjax.data.common import (
     ATTRIBUTE_NAMES,
     CLASS_NAMES,
@@ -86,8 +87,7 @@ GROUND_COLOURS = {
     "centre_line": (230, 190, 40),
     "sky": (160, 195, 235),
 }
-# BEV segmentation classes (paper appendix): 'vehicles' is every wheeled class.
-SEGMENTATION_CLASSES = ("car", "vehicles", "road", "lane", "ped_crossing")
+# BEV segmentation (`SEG_CLASSES`, paper appendix): 'vehicles' is every wheeled class.
 VEHICLE_CLASSES = (
     "car",
     "truck",
@@ -423,8 +423,8 @@ def _ego_speed_profile(rng: np.random.Generator, duration: float, speed_range) -
 
 
 def _lidar2ego() -> np.ndarray:
-    R = geometry.quat_to_matrix(geometry.yaw_to_quat(LIDAR2EGO_YAW))
-    return geometry.make_transform(R, np.asarray(LIDAR2EGO_TRANSLATION))
+    R = poses.quat_to_matrix(poses.yaw_to_quat(LIDAR2EGO_YAW))
+    return poses.make_transform(R, np.asarray(LIDAR2EGO_TRANSLATION))
 
 
 def make_scene(
@@ -480,7 +480,7 @@ def make_scene(
         )
     objs = _objects_from_dicts(items, free)
 
-    rig = geometry.nuscenes_like_rig(config.image_scale)
+    rig = poses.nuscenes_like_rig(config.image_scale)
     rig["D"] = np.asarray(config.distortion, np.float64)
     rig["model"] = config.distortion_model
     positions = road.at(ego_s(np.linspace(0.0, duration, 50)), EGO_LATERAL)[0]
@@ -681,9 +681,9 @@ def bev_segmentation(
     bev2global: np.ndarray,
     time_s: float,
     bev_hw: tuple[int, int],
-    pc_range: Sequence[float] = geometry.PC_RANGE,
+    pc_range: Sequence[float] = PC_RANGE,
 ) -> np.ndarray:
-    """BEV segmentation ground truth `[5, H, W] uint8` in SEGMENTATION_CLASSES order.
+    """BEV segmentation ground truth `[5, H, W] uint8` in SEG_CLASSES order.
 
     Cell (row, col) covers x = x_min + (col + 0.5) * cell_w, y = y_min + (row + 0.5) *
     cell_h of the BEV frame (as `geometry.bev_cell_centres`). 'car' and 'vehicles' are the
@@ -693,7 +693,7 @@ def bev_segmentation(
     bev_h, bev_w = bev_hw
     x0, y0, _, x1, y1, _ = pc_range
     cell_w, cell_h = (x1 - x0) / bev_w, (y1 - y0) / bev_h
-    global2bev = geometry.invert_transform(bev2global)
+    global2bev = poses.invert_transform(bev2global)
 
     def world_to_px(p):
         p = np.asarray(p, np.float64)
@@ -713,7 +713,8 @@ def bev_segmentation(
         name = CLASS_NAMES[scene.objects.label[k]]
         if name not in VEHICLE_CLASSES:
             continue
-        corners = _footprint(centres[k, :2], scene.objects.size[k], yaws[k])
+        box = np.r_[centres[k], scene.objects.size[k], yaws[k]]
+        corners = poses.bev_corners(box)
         poly = np.round(world_to_px(corners) * 16).astype(np.int32)
         cv2.fillConvexPoly(masks[1], poly, 1, cv2.LINE_8, 4)
         if name == "car":
@@ -748,9 +749,9 @@ class SegmentationLookup:
         self,
         frame: dict,
         bev_hw: tuple[int, int],
-        pc_range: Sequence[float] = geometry.PC_RANGE,
+        pc_range: Sequence[float] = PC_RANGE,
     ) -> np.ndarray:
-        """`[5, H, W] uint8` masks (SEGMENTATION_CLASSES) for one frame of the dataset."""
+        """`[5, H, W] uint8` masks (SEG_CLASSES) for one frame of the dataset."""
         index = int(frame["scene_id"])
         if index not in self._scenes:
             self._scenes[index] = make_scene(self.seed, index, self.config)
@@ -759,43 +760,18 @@ class SegmentationLookup:
         return bev_segmentation(scene, bev2global, float(frame["timestamp"]), bev_hw, pc_range)
 
 
-def _footprint(xy: np.ndarray, size_wlh: np.ndarray, yaw: float) -> np.ndarray:
-    w, l = size_wlh[0], size_wlh[1]
-    c, s = math.cos(yaw), math.sin(yaw)
-    local = np.array([[l / 2, w / 2], [l / 2, -w / 2], [-l / 2, -w / 2], [-l / 2, w / 2]])
-    return xy + local @ np.array([[c, s], [-s, c]])
-
-
 # ------------------------------------------------------------------ rendering
-# Box corners in the box frame: index = 4 i + 2 j + k for signs (x, y, z) = (+-, +-, +-).
-_CORNER_SIGNS = np.array(
-    [[sx, sy, sz] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)], np.float64
-)
-# Faces as convex vertex cycles, with their outward normals in the box frame. No bottom:
-# the cameras are above the ground.
+# Faces as convex vertex cycles of the `poses.box_corners` order (bottom 0-3, top 4-7:
+# front-left, back-left, back-right, front-right), with their outward normals in the box
+# frame. No bottom: the cameras are above the ground.
 _FACES = (
-    ((0, 1, 3, 2), (1.0, 0.0, 0.0)),  # front (+x, the heading)
-    ((4, 5, 7, 6), (-1.0, 0.0, 0.0)),  # back
-    ((0, 1, 5, 4), (0.0, 1.0, 0.0)),  # left
-    ((2, 3, 7, 6), (0.0, -1.0, 0.0)),  # right
-    ((0, 2, 6, 4), (0.0, 0.0, 1.0)),  # top
+    ((4, 0, 3, 7), (1.0, 0.0, 0.0)),  # front (+x, the heading)
+    ((5, 1, 2, 6), (-1.0, 0.0, 0.0)),  # back
+    ((4, 0, 1, 5), (0.0, 1.0, 0.0)),  # left
+    ((7, 3, 2, 6), (0.0, -1.0, 0.0)),  # right
+    ((4, 7, 6, 5), (0.0, 0.0, 1.0)),  # top
 )
 NEAR_PLANE = 0.05  # m
-
-
-def box_corners(centre: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """Corners `[..., 8, 3]` of boxes (centre `[..., 3]`, size `[..., 3]` w, l, h, yaw `[...]`).
-
-    Corner order: index 4 i + 2 j + k has signs (x, y, z) = ((+, -)[i], (+, -)[j], (+, -)[k])
-    in the box frame (x along the length, y along the width).
-    """
-    centre, size_wlh, yaw = np.asarray(centre), np.asarray(size_wlh), np.asarray(yaw)
-    half = 0.5 * np.stack([size_wlh[..., 1], size_wlh[..., 0], size_wlh[..., 2]], -1)
-    local = _CORNER_SIGNS * half[..., None, :]
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    x = c * local[..., 0] - s * local[..., 1]
-    y = s * local[..., 0] + c * local[..., 1]
-    return np.stack([x, y, local[..., 2]], -1) + centre[..., None, :]
 
 
 def _clip_near(poly: np.ndarray) -> np.ndarray:
@@ -997,12 +973,13 @@ def _render_boxes(
 ) -> None:
     objs = scene.objects
     h, w = renderer.image_hw
-    global2cam = geometry.invert_transform(cam2global)
+    global2cam = poses.invert_transform(cam2global)
     distance = np.linalg.norm(centres[:, :2] - cam2global[:2, 3], axis=1)
     near = np.nonzero(distance < scene.config.render_range)[0]
     if len(near) == 0:
         return
-    corners = box_corners(centres[near], objs.size[near], yaws[near])  # [O, 8, 3] world
+    boxes = np.concatenate([centres[near], objs.size[near], yaws[near, None]], axis=-1)
+    corners = poses.box_corners(boxes)  # [O, 8, 3] world
     corners_cam = corners @ global2cam[:3, :3].T + global2cam[:3, 3]
     image_rect = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32) - 0.5
     order = np.argsort(-distance[near])  # far to near
@@ -1149,7 +1126,7 @@ def generate_synthetic(
         )
     start = time.perf_counter()
     os.makedirs(root, exist_ok=True)
-    rig = geometry.nuscenes_like_rig(scale)
+    rig = poses.nuscenes_like_rig(scale)
     rig["D"] = np.asarray(config.distortion, np.float64)
     rig["model"] = config.distortion_model
     rays = camera_rays(rig)
@@ -1206,7 +1183,7 @@ def generate_synthetic(
 class SegmentationSource:
     """A frame source of a generated synthetic dataset whose frames also carry
     `gt_seg [5, H, W] uint8` (`SegmentationLookup` on the frame's scene, time and
-    bev2global; SEGMENTATION_CLASSES order, row = y, column = x of the BEV frame).
+    bev2global; SEG_CLASSES order, row = y, column = x of the BEV frame).
 
     Everything else (len, scene_ids, ...) is the wrapped source's. The masks travel with
     the frame through the transforms (`transforms.flip_rig` mirrors them with the world).
@@ -1217,7 +1194,7 @@ class SegmentationSource:
         source,
         root: str,
         bev_hw: tuple[int, int],
-        pc_range: Sequence[float] = geometry.PC_RANGE,
+        pc_range: Sequence[float] = PC_RANGE,
     ):
         self.source = source
         self.lookup = SegmentationLookup(root)

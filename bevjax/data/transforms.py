@@ -6,7 +6,7 @@ point projected with the new `lidar2img` lands where the transformed images show
 
 Pixel convention: `lidar2img` maps to OpenCV pixel coordinates (pixel (0, 0) centred at
 u = v = 0), as nuScenes' intrinsics. Resizing uses OpenCV's exact pixel-centre mapping
-u' = s u + 0.5 (s - 1); the reference pipeline (and `geometry.scale_lidar2img`) drop the
+u' = s u + 0.5 (s - 1); the reference pipeline (and `poses.scale_lidar2img`) drop the
 0.5 (s - 1) shift, a difference of at most half a pixel.
 
 Horizontal flip (`flip_rig`) mirrors the whole world in a vertical plane through the BEV

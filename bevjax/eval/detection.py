@@ -23,8 +23,8 @@ as one loop over "rank within the group", vectorised over all groups and thresho
 on the sparse set of (prediction, GT) pairs closer than the largest threshold.
 
 Box layout here: `translation [N, 3]` global, `size [N, 3]` (w, l, h), `yaw [N]`
-(of the box length axis, from the quaternion like the devkit's `quaternion_yaw`),
-`velocity [N, 2]` global.
+(of the box length axis, from the quaternion by `poses.quat_to_yaw`, the devkit's
+`quaternion_yaw`), `velocity [N, 2]` global.
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from bevjax import geometry
+from bevjax import poses
+from bevjax.constants import METRIC_KEYS
 
 # Label order (SPEC 6) and the attribute order that `gt_attrs` index: the data's.
 from bevjax.data.common import ATTRIBUTE_NAMES, CLASS_NAMES
@@ -307,7 +308,7 @@ def box_table(
         sample_index=sample_index,
         translation=translation.reshape(n, 3),
         size=size.reshape(n, 3),
-        yaw=geometry.quat_to_yaw(rotation.reshape(n, 4)).reshape(n),
+        yaw=poses.quat_to_yaw(rotation.reshape(n, 4)).reshape(n),
         velocity=velocity.reshape(n, 2),
         label=label,
         score=score,
@@ -334,7 +335,7 @@ def _points_in_boxes(points: np.ndarray, racks: np.ndarray) -> np.ndarray:
     faces inclusive like the devkit's points_in_box -> [P] bool."""
     if racks.shape[0] == 0 or points.shape[0] == 0:
         return np.zeros(points.shape[0], bool)
-    rotation = geometry.quat_to_matrix(racks[:, 6:10])
+    rotation = poses.quat_to_matrix(racks[:, 6:10])
     local = np.einsum("rji,prj->pri", rotation, points[:, None, :] - racks[None, :, :3])
     half = np.stack([racks[:, 4], racks[:, 3], racks[:, 5]], axis=1) / 2.0  # (l, w, h) / 2
     return (np.abs(local) <= half[None]).all(axis=2).any(axis=1)
@@ -701,7 +702,6 @@ def evaluate(
 
 
 # -------------------------------------------------------------------- reporting
-_SUMMARY_KEYS = ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE")
 _CLASS_COLUMNS = ("AP", "ATE", "ASE", "AOE", "AVE", "AAE")
 
 
@@ -711,8 +711,8 @@ def _fmt(value: float) -> str:
 
 def format_table(result: Mapping[str, Any]) -> str:
     """Paper-style plain-text summary (NDS, mAP, mATE ... mAAE) and per-class table."""
-    head = "  ".join(f"{k:>6}" for k in _SUMMARY_KEYS)
-    row = "  ".join(f"{_fmt(result[k]):>6}" for k in _SUMMARY_KEYS)
+    head = "  ".join(f"{k:>6}" for k in METRIC_KEYS)
+    row = "  ".join(f"{_fmt(result[k]):>6}" for k in METRIC_KEYS)
     lines = [head, row, ""]
     lines.append(f"{'class':<22}" + "".join(f"{c:>8}" for c in _CLASS_COLUMNS))
     for name in CLASS_NAMES:
@@ -723,8 +723,8 @@ def format_table(result: Mapping[str, Any]) -> str:
 
 def format_markdown(result: Mapping[str, Any]) -> str:
     """The same tables as Markdown."""
-    lines = ["| " + " | ".join(_SUMMARY_KEYS) + " |", "|" + "---|" * len(_SUMMARY_KEYS)]
-    lines.append("| " + " | ".join(_fmt(result[k]) for k in _SUMMARY_KEYS) + " |")
+    lines = ["| " + " | ".join(METRIC_KEYS) + " |", "|" + "---|" * len(METRIC_KEYS)]
+    lines.append("| " + " | ".join(_fmt(result[k]) for k in METRIC_KEYS) + " |")
     lines += ["", "| class | " + " | ".join(_CLASS_COLUMNS) + " |"]
     lines.append("|---|" + "---|" * len(_CLASS_COLUMNS))
     for name in CLASS_NAMES:
@@ -762,7 +762,7 @@ def boxes_to_global(boxes: np.ndarray, bev2global: np.ndarray):
     yaw_matrix = np.stack([cos, -sin, zeros, sin, cos, zeros, zeros, zeros, ones], axis=1).reshape(
         -1, 3, 3
     )
-    quat = geometry.matrix_to_quat(np.einsum("ij,mjk->mik", rotation, yaw_matrix))
+    quat = poses.matrix_to_quat(np.einsum("ij,mjk->mik", rotation, yaw_matrix))
     quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     velocity3 = np.concatenate([boxes[:, 7:9], zeros[:, None]], axis=1) @ rotation.T
     return translation, boxes[:, 3:6].copy(), quat, velocity3[:, :2]

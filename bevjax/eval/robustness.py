@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from bevjax import geometry
+from bevjax import poses
 
 
 def _axis_rotations(angles_deg: np.ndarray) -> np.ndarray:
@@ -111,11 +111,11 @@ def perturb_lidar2img(
     k4 = np.broadcast_to(np.eye(4), cams + (4, 4)).copy()
     k4[..., :3, :3] = intrinsics
     bev2cam = np.linalg.solve(k4, matrix)
-    cam2bev = geometry.invert_transform(bev2cam)
-    noisy_cam2bev = geometry.make_transform(
+    cam2bev = poses.invert_transform(bev2cam)
+    noisy_cam2bev = poses.make_transform(
         cam2bev[..., :3, :3] @ _axis_rotations(angles), cam2bev[..., :3, 3] + offsets
     )
-    noisy = k4 @ geometry.invert_transform(noisy_cam2bev)
+    noisy = k4 @ poses.invert_transform(noisy_cam2bev)
     return noisy.astype(lidar2img.dtype), {"angles_deg": angles, "offsets_m": offsets}
 
 

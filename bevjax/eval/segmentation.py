@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-SEG_CLASSES = ("car", "vehicles", "road", "lane", "ped_crossing")
+from bevjax.constants import SEG_CLASSES
 
 
 class BEVIoU:

@@ -21,24 +21,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-
-def bev_corners(boxes: np.ndarray) -> np.ndarray:
-    """Counter-clockwise BEV corners [N, 4, 2] of boxes [N, >=7]."""
-    boxes = np.asarray(boxes, np.float64)
-    half_l, half_w = boxes[:, 4] / 2, boxes[:, 3] / 2
-    local = np.stack(
-        [
-            np.stack([half_l, -half_w], -1),
-            np.stack([half_l, half_w], -1),
-            np.stack([-half_l, half_w], -1),
-            np.stack([-half_l, -half_w], -1),
-        ],
-        axis=1,
-    )
-    cos, sin = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    x = cos[:, None] * local[..., 0] - sin[:, None] * local[..., 1] + boxes[:, None, 0]
-    y = sin[:, None] * local[..., 0] + cos[:, None] * local[..., 1] + boxes[:, None, 1]
-    return np.stack([x, y], axis=-1)
+from bevjax import poses
 
 
 def _cross(o, a, b) -> float:
@@ -82,7 +65,7 @@ def iou_3d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     iou = np.zeros((boxes_a.shape[0], boxes_b.shape[0]))
     if iou.size == 0:
         return iou
-    corners_a, corners_b = bev_corners(boxes_a), bev_corners(boxes_b)
+    corners_a, corners_b = poses.bev_corners(boxes_a), poses.bev_corners(boxes_b)
     # Only pairs whose circumscribed circles overlap can intersect.
     radius_a = np.hypot(boxes_a[:, 3], boxes_a[:, 4]) / 2
     radius_b = np.hypot(boxes_b[:, 3], boxes_b[:, 4]) / 2

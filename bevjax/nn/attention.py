@@ -79,7 +79,7 @@ def _level_normaliser(spatial_shapes: Sequence[tuple[int, int]]) -> jax.Array:
     return jnp.asarray([[w, h] for h, w in spatial_shapes], jnp.float32)
 
 
-class TemporalSelfAttention(nn.Module):
+class TemporalSelfAttention(nn.Module, kw_only=True):
     """Deformable self-attention over two queues of values: the aligned history BEV and
     the current BEV query (SPEC 2).
 
@@ -242,7 +242,7 @@ def gather_hit_views(reference_cam: jax.Array, hit_heights: jax.Array, capacity:
     return HitViews(indices, slot_valid, reference, count, overflow, compacted)
 
 
-class SpatialCrossAttention(nn.Module):
+class SpatialCrossAttention(nn.Module, kw_only=True):
     """Each BEV query reads the camera features of its hit views; results are averaged over
     the hit views, projected, dropped out and added to the query.
 
@@ -279,98 +279,118 @@ class SpatialCrossAttention(nn.Module):
         views: the hit views of `gather_hit_views` (shared by all layers) -> [B, Q, C]."""
         if self.mode not in ("local", "points", "global"):
             raise ValueError(f"sca mode must be 'local', 'points' or 'global', got {self.mode!r}")
-        batch, num_query, channels = query.shape
-        num_cams, num_pixels = features.shape[1], features.shape[2]
+        channels = query.shape[-1]
         spatial_shapes = tuple(tuple(int(s) for s in hw) for hw in spatial_shapes)
         if len(spatial_shapes) != self.num_levels:
             raise ValueError(f"expected {self.num_levels} feature levels, got {spatial_shapes}")
-        compacted = views.compacted
-        indices, slot_valid, reference = views.indices, views.slot_valid, views.reference
-        slots = indices.shape[-1]
-        depth = reference.shape[-2]
-        heads = self.num_heads
-        head_dims = channels // heads
 
         if self.mode == "global":
-            out = _global_attention(
-                PackedInProjection(channels, self.dtype, name="in_proj"),
-                query,
-                features,
-                indices if compacted else None,
-                heads,
-            )  # [B, N, K, C]
+            in_proj = PackedInProjection(embed_dims=channels, dtype=self.dtype, name="in_proj")
+            indices = views.indices if views.compacted else None
+            out = _global_attention(in_proj, query, features, indices, self.num_heads)
         else:
             value = _dense(channels, "value_proj", self.dtype)(features)
-            value = value.reshape(batch * num_cams, num_pixels, heads, head_dims)
-            levels = self.num_levels
             if self.mode == "local":
-                points = self.num_points
-                if points % depth:
-                    raise ValueError(f"num_points ({points}) must be a multiple of D ({depth})")
-                offsets = _offset_dense(
-                    heads, levels, points, "sampling_offsets", self.dtype, self.offset_init_scale
-                )(query)
-                logits = _weight_dense(heads * levels * points, "attention_weights", self.dtype)(
-                    query
+                locations, weights = self._deformable_points(query, views, spatial_shapes)
+            else:
+                locations, weights = _pillar_points(
+                    views.reference, self.num_heads, self.num_levels
                 )
-                # Offsets and weights depend only on the query: compute once, gather per view.
-                offsets = offsets.astype(jnp.float32).reshape(
-                    batch, num_query, heads, levels, points, 2
-                )
-                weights = jax.nn.softmax(
-                    logits.astype(jnp.float32).reshape(batch, num_query, heads, levels * points),
-                    axis=-1,
-                ).reshape(batch, num_query, heads, levels, points)
-                if compacted:
-                    offsets = _gather_queries(offsets, indices)
-                    weights = _gather_queries(weights, indices)
-                else:
-                    offsets = jnp.broadcast_to(
-                        offsets[:, None], (batch, num_cams, *offsets.shape[1:])
-                    )
-                    weights = jnp.broadcast_to(
-                        weights[:, None], (batch, num_cams, *weights.shape[1:])
-                    )
-                normaliser = _level_normaliser(spatial_shapes)  # [L, 2]
-                offsets = offsets / normaliser[None, None, None, None, :, None, :]
-                # point p = a * D + z is anchored at height z.
-                offsets = offsets.reshape(
-                    batch, num_cams, slots, heads, levels, points // depth, depth, 2
-                )
-                locations = reference[:, :, :, None, None, None, :, :] + offsets
-                locations = locations.reshape(batch, num_cams, slots, heads, levels, points, 2)
-            else:  # 'points': the projected pillar points themselves, uniform weights
-                points = depth
-                locations = jnp.broadcast_to(
-                    reference[:, :, :, None, None, :, :],
-                    (batch, num_cams, slots, heads, levels, points, 2),
-                )
-                weights = jnp.full(
-                    (batch, num_cams, slots, heads, levels, points), 1.0 / (levels * points)
-                )
-            out = multi_scale_deformable_attention(
-                value,
-                spatial_shapes,
-                locations.reshape(batch * num_cams, slots, heads, levels, points, 2),
-                weights.reshape(batch * num_cams, slots, heads, levels, points),
-            )
-            out = out.reshape(batch, num_cams, slots, channels)
-
-        out = jnp.where(slot_valid[..., None], out, jnp.zeros((), out.dtype))
-        if compacted:
-            accumulated = jax.vmap(
-                lambda o, i: (
-                    jnp.zeros((num_query, channels), jnp.float32)
-                    .at[i.reshape(-1)]
-                    .add(o.reshape(-1, channels).astype(jnp.float32), mode="drop")
-                )
-            )(out, indices)
-        else:
-            accumulated = jnp.sum(out.astype(jnp.float32), axis=1)
-        averaged = (accumulated / views.count[..., None]).astype(self.dtype)
+            out = _sample_views(value, spatial_shapes, locations, weights, self.num_heads)
+        averaged = _average_over_views(out, views, query.shape[1]).astype(self.dtype)
         averaged = _dense(channels, "output_proj", self.dtype)(averaged)
         averaged = nn.Dropout(self.dropout)(averaged, deterministic=deterministic)
         return averaged + query
+
+    def _deformable_points(
+        self, query: jax.Array, views: HitViews, spatial_shapes: tuple[tuple[int, int], ...]
+    ) -> tuple[jax.Array, jax.Array]:
+        """'local' mode: learned offsets around each pillar anchor and softmax weights.
+
+        query [B, Q, C] -> locations [B, N, K, heads, L, P, 2] (normalised x, y) and
+        weights [B, N, K, heads, L, P]; point p = a * D + z is anchored at height z.
+        Called from `__call__` (its dense layers are this module's parameters).
+        """
+        batch, num_query, _ = query.shape
+        heads, levels, points = self.num_heads, self.num_levels, self.num_points
+        reference = views.reference  # [B, N, K, D, 2]
+        num_cams, slots, depth = reference.shape[1], reference.shape[2], reference.shape[3]
+        if points % depth:
+            raise ValueError(f"num_points ({points}) must be a multiple of D ({depth})")
+        offsets = _offset_dense(
+            heads, levels, points, "sampling_offsets", self.dtype, self.offset_init_scale
+        )(query)
+        logits = _weight_dense(heads * levels * points, "attention_weights", self.dtype)(query)
+        # Offsets and weights depend only on the query: computed once, gathered per view.
+        offsets = offsets.astype(jnp.float32).reshape(batch, num_query, heads, levels, points, 2)
+        weights = jax.nn.softmax(
+            logits.astype(jnp.float32).reshape(batch, num_query, heads, levels * points), axis=-1
+        ).reshape(batch, num_query, heads, levels, points)
+        offsets = _per_view(offsets, views, num_cams)
+        weights = _per_view(weights, views, num_cams)
+        offsets = offsets / _level_normaliser(spatial_shapes)[None, None, None, None, :, None, :]
+        offsets = offsets.reshape(batch, num_cams, slots, heads, levels, points // depth, depth, 2)
+        locations = reference[:, :, :, None, None, None, :, :] + offsets
+        return locations.reshape(batch, num_cams, slots, heads, levels, points, 2), weights
+
+
+def _per_view(x: jax.Array, views: HitViews, num_cams: int) -> jax.Array:
+    """x [B, Q, ...] per query -> [B, N, K, ...] per (camera, slot) of the hit views."""
+    if views.compacted:
+        return _gather_queries(x, views.indices)
+    return jnp.broadcast_to(x[:, None], (x.shape[0], num_cams, *x.shape[1:]))
+
+
+def _pillar_points(reference: jax.Array, heads: int, levels: int) -> tuple[jax.Array, jax.Array]:
+    """'points' mode: the projected pillar points themselves, uniform weights.
+
+    reference [B, N, K, D, 2] -> locations [B, N, K, heads, L, D, 2], weights [..., D]."""
+    batch, num_cams, slots, depth, _ = reference.shape
+    locations = jnp.broadcast_to(
+        reference[:, :, :, None, None, :, :], (batch, num_cams, slots, heads, levels, depth, 2)
+    )
+    weights = jnp.full((batch, num_cams, slots, heads, levels, depth), 1.0 / (levels * depth))
+    return locations, weights
+
+
+def _sample_views(
+    value: jax.Array,
+    spatial_shapes: tuple[tuple[int, int], ...],
+    locations: jax.Array,
+    weights: jax.Array,
+    heads: int,
+) -> jax.Array:
+    """Deformable sampling of every camera's features at the slots' points.
+
+    value [B, N, S, C], locations [B, N, K, heads, L, P, 2], weights [B, N, K, heads, L, P]
+    -> [B, N, K, C] (the op runs with the B * N (sample, camera) pairs as its batch)."""
+    batch, num_cams, num_pixels, channels = value.shape
+    slots, levels, points = locations.shape[2], locations.shape[4], locations.shape[5]
+    out = multi_scale_deformable_attention(
+        value.reshape(batch * num_cams, num_pixels, heads, channels // heads),
+        spatial_shapes,
+        locations.reshape(batch * num_cams, slots, heads, levels, points, 2),
+        weights.reshape(batch * num_cams, slots, heads, levels, points),
+    )
+    return out.reshape(batch, num_cams, slots, channels)
+
+
+def _average_over_views(out: jax.Array, views: HitViews, num_query: int) -> jax.Array:
+    """out [B, N, K, C] per (camera, slot) -> [B, Q, C] float32: each query's mean over
+    the views it attended (empty slots contribute nothing)."""
+    channels = out.shape[-1]
+    out = jnp.where(views.slot_valid[..., None], out, jnp.zeros((), out.dtype))
+    if views.compacted:
+        accumulated = jax.vmap(
+            lambda o, i: (
+                jnp.zeros((num_query, channels), jnp.float32)
+                .at[i.reshape(-1)]
+                .add(o.reshape(-1, channels).astype(jnp.float32), mode="drop")
+            )
+        )(out, views.indices)
+    else:
+        accumulated = jnp.sum(out.astype(jnp.float32), axis=1)
+    return accumulated / views.count[..., None]
 
 
 def _global_attention(in_proj, query, features, indices, heads):
@@ -394,7 +414,7 @@ def _global_attention(in_proj, query, features, indices, heads):
     return attended.reshape(*q.shape[:-1], channels)
 
 
-class PackedInProjection(nn.Module):
+class PackedInProjection(nn.Module, kw_only=True):
     """q | k | v projections packed in one [C, 3C] kernel (torch `in_proj_weight` order)."""
 
     embed_dims: int = 256
@@ -417,7 +437,7 @@ class PackedInProjection(nn.Module):
         return project(q_in, 0), project(k_in, 1), project(v_in, 2)
 
 
-class MultiHeadSelfAttention(nn.Module):
+class MultiHeadSelfAttention(nn.Module, kw_only=True):
     """torch nn.MultiheadAttention as mmcv uses it: q = k = x + pos, v = x; residual.
 
     mmcv's `MultiheadAttention(dropout=p)` drops both the attention probabilities (inside
@@ -434,7 +454,9 @@ class MultiHeadSelfAttention(nn.Module):
         """x [B, Q, C], pos [B, Q, C] -> [B, Q, C]."""
         c, heads = self.embed_dims, self.num_heads
         positioned = x + pos
-        q, k, v = PackedInProjection(c, self.dtype, name="in_proj")(positioned, positioned, x)
+        q, k, v = PackedInProjection(embed_dims=c, dtype=self.dtype, name="in_proj")(
+            positioned, positioned, x
+        )
         split = lambda t: t.reshape(*t.shape[:-1], heads, c // heads)  # noqa: E731
         drop_attention = not deterministic and self.dropout > 0
         out = nn.dot_product_attention(
@@ -451,7 +473,7 @@ class MultiHeadSelfAttention(nn.Module):
         return out + x
 
 
-class DecoderCrossAttention(nn.Module):
+class DecoderCrossAttention(nn.Module, kw_only=True):
     """Deformable cross-attention of object queries on the BEV (one level).
 
     query [B, Q, C] + pos predicts offsets and weights around reference [B, Q, 2]; value is
@@ -495,7 +517,7 @@ class DecoderCrossAttention(nn.Module):
         return out + query
 
 
-class FeedForward(nn.Module):
+class FeedForward(nn.Module, kw_only=True):
     """Linear -> ReLU -> dropout -> Linear -> dropout, + residual (mmcv FFN)."""
 
     embed_dims: int = 256
@@ -531,3 +553,14 @@ def learned_bev_positions(module: nn.Module, bev_hw: tuple[int, int], dims: int)
 
 def layer_norm(name: str, dtype) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=LN_EPS, dtype=dtype, name=name)
+
+
+def feed_forward_and_norm(
+    x: jax.Array, *, ffn_dims: int, dropout: float, dtype, deterministic: bool
+) -> jax.Array:
+    """The closing block of every post-norm transformer layer here: `FeedForward` 'ffn'
+    then LayerNorm 'norm3' (parameters of the calling module). x [..., C] -> [..., C]."""
+    x = FeedForward(
+        embed_dims=x.shape[-1], hidden_dims=ffn_dims, dropout=dropout, dtype=dtype, name="ffn"
+    )(x, deterministic)
+    return layer_norm("norm3", dtype)(x)

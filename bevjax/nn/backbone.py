@@ -61,7 +61,7 @@ def _group_norm(name: str, dtype, channels: int):
     return nn.GroupNorm(num_groups=min(8, channels), epsilon=BN_EPS, dtype=dtype, name=name)
 
 
-class ModulatedDeformConv(nn.Module):
+class ModulatedDeformConv(nn.Module, kw_only=True):
     """DCNv2: a modulated deformable k x k conv with one deformable group and no bias, as
     mmcv's `ModulatedDeformConv2dPack` (the reference backbone's DCNv2).
 
@@ -108,8 +108,9 @@ class ModulatedDeformConv(nn.Module):
         tap_i, tap_j = jnp.divmod(jnp.arange(taps), k)
         rows = (jnp.arange(out_h) * stride - pad)[:, None, None] + tap_i[None, None, :]
         cols = (jnp.arange(out_w) * stride - pad)[None, :, None] + tap_j[None, None, :]
-        y = rows[None] + offsets[..., 0]  # [B, H_out, W_out, taps] input pixel coordinates
-        x_px = cols[None] + offsets[..., 1]
+        # [B, H_out, W_out, taps] input pixel coordinates
+        y = rows[None].astype(jnp.float32) + offsets[..., 0]
+        x_px = cols[None].astype(jnp.float32) + offsets[..., 1]
         # Pixel centre p sits at normalised (p + 0.5) / size (align_corners=False).
         locations = jnp.stack([(x_px + 0.5) / width, (y + 0.5) / height], axis=-1)
         queries = out_h * out_w * taps
@@ -125,7 +126,7 @@ class ModulatedDeformConv(nn.Module):
         return jnp.einsum("bhwtc,tco->bhwo", samples, kernel)
 
 
-class BasicBlock(nn.Module):
+class BasicBlock(nn.Module, kw_only=True):
     """ResNet-18/34 block: 3x3 (stride) -> BN -> ReLU -> 3x3 -> BN, + identity, ReLU.
 
     `group_norm` swaps the frozen BatchNorms for GroupNorms (the from-scratch small CNN).
@@ -156,7 +157,7 @@ class BasicBlock(nn.Module):
         return nn.relu(out + identity)
 
 
-class Bottleneck(nn.Module):
+class Bottleneck(nn.Module, kw_only=True):
     """ResNet-50/101 block: 1x1 -> 3x3 -> 1x1 (x4 channels), + identity, ReLU.
 
     style 'pytorch' strides the 3x3 conv, 'caffe' strides the first 1x1 conv.
@@ -179,7 +180,13 @@ class Bottleneck(nn.Module):
         out = _conv(self.planes, 1, stride_1x1, "conv1", self.dtype)(x)
         out = nn.relu(_frozen_bn("bn1", self.dtype)(out))
         if self.dcn:  # DCNv2 (mmcv's checkpoint keys: conv2.weight, conv2.conv_offset.*)
-            conv2 = ModulatedDeformConv(self.planes, 3, stride_3x3, self.dtype, name="conv2")
+            conv2 = ModulatedDeformConv(
+                features=self.planes,
+                kernel_size=3,
+                stride=stride_3x3,
+                dtype=self.dtype,
+                name="conv2",
+            )
         else:
             conv2 = _conv(self.planes, 3, stride_3x3, "conv2", self.dtype)
         out = conv2(out)
@@ -192,7 +199,7 @@ class Bottleneck(nn.Module):
         return nn.relu(out + identity)
 
 
-class ResNet(nn.Module):
+class ResNet(nn.Module, kw_only=True):
     """ResNet-18/50/101 returning the stages in `out_indices` (0 = C2 ... 3 = C5).
 
     images [B, H, W, 3] (already normalised) -> list of [B, H/s, W/s, C_s].
@@ -225,7 +232,7 @@ class ResNet(nn.Module):
                 if block_cls is Bottleneck:
                     kwargs = {"style": self.style, "dcn": bool(self.dcn_stages[stage])}
                 x = block_cls(
-                    planes,
+                    planes=planes,
                     stride=stride,
                     downsample=block == 0 and (stride != 1 or in_channels != out_channels),
                     dtype=self.dtype,
@@ -238,7 +245,7 @@ class ResNet(nn.Module):
         return outputs
 
 
-class SmallCNN(nn.Module):
+class SmallCNN(nn.Module, kw_only=True):
     """A few strided BasicBlocks for tests and the CPU demo (nano preset).
 
     images [B, H, W, 3] -> [[B, H/s, W/s, widths[-1]]] with s = prod(strides) (one level).
@@ -264,7 +271,7 @@ class SmallCNN(nn.Module):
         x = nn.relu(_group_norm("gn1", self.dtype, self.widths[0])(x))
         for stage, (width, stride) in enumerate(zip(self.widths[1:], strides[1:], strict=True)):
             x = BasicBlock(
-                width,
+                planes=width,
                 stride=stride,
                 downsample=True,
                 group_norm=True,
@@ -299,11 +306,3 @@ def build_backbone(
             dtype=dtype,
         )
     raise ValueError(f"backbone must be 'resnet18', 'resnet50', 'resnet101' or 'cnn', got {name!r}")
-
-
-def backbone_channels(name: str, out_indices: Sequence[int], cnn_widths: Sequence[int]) -> tuple:
-    """Channels of each returned feature level (for documentation and checks)."""
-    if name == "cnn":
-        return (cnn_widths[-1],)
-    expansion = 1 if name == "resnet18" else 4
-    return tuple(64 * 2**i * expansion for i in out_indices)

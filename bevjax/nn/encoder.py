@@ -13,19 +13,20 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevjax import geometry
+from bevjax import constants, geometry
+from bevjax.nn import shared_fields
 from bevjax.nn.attention import (
-    FeedForward,
     HitViews,
     SpatialCrossAttention,
     TemporalSelfAttention,
+    feed_forward_and_norm,
     gather_hit_views,
     layer_norm,
     learned_bev_positions,
 )
 
 
-class EncoderLayer(nn.Module):
+class EncoderLayer(nn.Module, kw_only=True):
     """One BEVFormer layer: bev [B, Q, C] -> [B, Q, C]."""
 
     embed_dims: int = 256
@@ -33,8 +34,8 @@ class EncoderLayer(nn.Module):
     ffn_dims: int = 512
     tsa_points: int = 4
     sca_points: int = 8
-    num_levels: int = 1
-    sca_mode: str = "local"
+    fpn_levels: int = 1
+    sca: str = "local"
     offsets_from: str = "query_and_history"
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
@@ -44,7 +45,8 @@ class EncoderLayer(nn.Module):
     def __call__(
         self,
         query: jax.Array,
-        query_pos: jax.Array,
+        *,
+        pos: jax.Array,
         history: jax.Array,
         encoder_query: jax.Array,
         history_valid: jax.Array,
@@ -55,7 +57,7 @@ class EncoderLayer(nn.Module):
         views: HitViews,
         deterministic: bool = True,
     ) -> jax.Array:
-        """query [B, Q, C] the layer input, query_pos [Q, C], history [B, Q, C] aligned
+        """query [B, Q, C] the layer input, pos [Q, C] the BEV positions, history [B, Q, C] aligned
         previous BEV, encoder_query [B, Q, C] the encoder's input query, history_valid [B]
         bool, reference_tsa [B, 2, Q, 2] TSA reference points per queue (history,
         current), features [B, N, S, C], views: the hit views.
@@ -76,22 +78,27 @@ class EncoderLayer(nn.Module):
             dropout=self.dropout,
             dtype=self.dtype,
             name="temporal_self_attn",
-        )(query, query_pos, history_value, current_value, reference_tsa, bev_hw, deterministic)
+        )(query, pos, history_value, current_value, reference_tsa, bev_hw, deterministic)
         x = layer_norm("norm1", self.dtype)(x)
         x = SpatialCrossAttention(
             embed_dims=c,
             num_heads=self.num_heads,
-            num_levels=self.num_levels,
+            num_levels=self.fpn_levels,
             num_points=self.sca_points,
-            mode=self.sca_mode,
+            mode=self.sca,
             dropout=self.dropout,
             dtype=self.dtype,
             offset_init_scale=self.sca_offset_init_scale,
             name="spatial_cross_attn",
         )(x, features, spatial_shapes, views, deterministic)
         x = layer_norm("norm2", self.dtype)(x)
-        x = FeedForward(c, self.ffn_dims, self.dropout, self.dtype, name="ffn")(x, deterministic)
-        return layer_norm("norm3", self.dtype)(x)
+        return feed_forward_and_norm(
+            x,
+            ffn_dims=self.ffn_dims,
+            dropout=self.dropout,
+            dtype=self.dtype,
+            deterministic=deterministic,
+        )
 
 
 def tsa_reference_points(
@@ -116,23 +123,23 @@ def tsa_reference_points(
     return jnp.stack([history_half, current_half], axis=1)
 
 
-class BEVEncoder(nn.Module):
+class BEVEncoder(nn.Module, kw_only=True):
     """Camera features + history -> BEV features [B, H*W, C] and diagnostics."""
 
     bev_hw: tuple[int, int] = (50, 50)
     embed_dims: int = 256
     num_heads: int = 8
     ffn_dims: int = 512
-    num_layers: int = 3
-    num_levels: int = 1
+    num_encoder_layers: int = 3
+    fpn_levels: int = 1
     num_cams: int = 6
     tsa_points: int = 4
     sca_points: int = 8
     num_pillar_heights: int = 4
-    sca_mode: str = "local"
+    sca: str = "local"
     sca_capacity: int = 0
     offsets_from: str = "query_and_history"
-    pc_range: Sequence[float] = geometry.PC_RANGE
+    pc_range: Sequence[float] = constants.PC_RANGE
     image_hw: tuple[int, int] = (480, 800)
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
@@ -162,8 +169,8 @@ class BEVEncoder(nn.Module):
         c = self.embed_dims
         num_query = bev_h * bev_w
         batch = lidar2img.shape[0]
-        if len(features) != self.num_levels:
-            raise ValueError(f"expected {self.num_levels} feature levels, got {len(features)}")
+        if len(features) != self.fpn_levels:
+            raise ValueError(f"expected {self.fpn_levels} feature levels, got {len(features)}")
 
         bev_queries = self.param("bev_embedding", nn.initializers.normal(1.0), (num_query, c))
         query_pos = learned_bev_positions(self, (bev_h, bev_w), c)  # [Q, C]
@@ -177,7 +184,7 @@ class BEVEncoder(nn.Module):
         query = bev_queries[None].astype(self.dtype) + ego[:, None, :]
         encoder_query = query  # TSA's current-queue value in every layer (with a history)
 
-        level_embeds = self.param("level_embeds", nn.initializers.normal(1.0), (self.num_levels, c))
+        level_embeds = self.param("level_embeds", nn.initializers.normal(1.0), (self.fpn_levels, c))
         cams_embeds = self.param("cams_embeds", nn.initializers.normal(1.0), (self.num_cams, c))
         flat, spatial_shapes = [], []
         for level, feat in enumerate(features):
@@ -208,32 +215,20 @@ class BEVEncoder(nn.Module):
             (bev_h, bev_w), history_shift, history_valid, self.legacy_shift
         )
 
-        for layer in range(self.num_layers):
-            query = EncoderLayer(
-                embed_dims=c,
-                num_heads=self.num_heads,
-                ffn_dims=self.ffn_dims,
-                tsa_points=self.tsa_points,
-                sca_points=self.sca_points,
-                num_levels=self.num_levels,
-                sca_mode=self.sca_mode,
-                offsets_from=self.offsets_from,
-                dropout=self.dropout,
-                dtype=self.dtype,
-                sca_offset_init_scale=self.sca_offset_init_scale,
-                name=f"layers_{layer}",
-            )(
+        layer_fields = shared_fields(EncoderLayer, self)
+        for layer in range(self.num_encoder_layers):
+            query = EncoderLayer(**layer_fields, name=f"layers_{layer}")(
                 query,
-                query_pos,
-                history,
-                encoder_query,
-                history_valid,
-                reference_tsa,
-                (bev_h, bev_w),
-                features_flat,
-                spatial_shapes,
-                views,
-                deterministic,
+                pos=query_pos,
+                history=history,
+                encoder_query=encoder_query,
+                history_valid=history_valid,
+                reference_tsa=reference_tsa,
+                bev_hw=(bev_h, bev_w),
+                features=features_flat,
+                spatial_shapes=spatial_shapes,
+                views=views,
+                deterministic=deterministic,
             )
         hit_pairs = jnp.sum(jnp.any(hit_heights, axis=-1).astype(jnp.int32), axis=(1, 2))
         return query, {"sca_overflow": views.overflow, "sca_hit_pairs": hit_pairs}

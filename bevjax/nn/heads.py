@@ -18,11 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bevjax import geometry
+from bevjax import constants, geometry
 from bevjax.nn.attention import (
     DecoderCrossAttention,
-    FeedForward,
     MultiHeadSelfAttention,
+    feed_forward_and_norm,
     layer_norm,
     learned_bev_positions,
 )
@@ -38,7 +38,7 @@ def inverse_sigmoid(x: jax.Array, eps: float = LOGIT_EPS) -> jax.Array:
     return jnp.log(jnp.maximum(x, eps) / jnp.maximum(1.0 - x, eps))
 
 
-class DecoderLayer(nn.Module):
+class DecoderLayer(nn.Module, kw_only=True):
     """query [B, Q, C], pos [B, Q, C], bev [B, H*W, C], reference [B, Q, 2] -> [B, Q, C]."""
 
     embed_dims: int = 256
@@ -51,19 +51,33 @@ class DecoderLayer(nn.Module):
     @nn.compact
     def __call__(self, query, pos, bev, bev_hw, reference, deterministic=True):
         c = self.embed_dims
-        x = MultiHeadSelfAttention(c, self.num_heads, self.dropout, self.dtype, name="self_attn")(
-            query, pos, deterministic
-        )
+        x = MultiHeadSelfAttention(
+            embed_dims=c,
+            num_heads=self.num_heads,
+            dropout=self.dropout,
+            dtype=self.dtype,
+            name="self_attn",
+        )(query, pos, deterministic)
         x = layer_norm("norm1", self.dtype)(x)
         x = DecoderCrossAttention(
-            c, self.num_heads, self.num_points, self.dropout, self.dtype, name="cross_attn"
+            embed_dims=c,
+            num_heads=self.num_heads,
+            num_points=self.num_points,
+            dropout=self.dropout,
+            dtype=self.dtype,
+            name="cross_attn",
         )(x, pos, bev, bev_hw, reference, deterministic)
         x = layer_norm("norm2", self.dtype)(x)
-        x = FeedForward(c, self.ffn_dims, self.dropout, self.dtype, name="ffn")(x, deterministic)
-        return layer_norm("norm3", self.dtype)(x)
+        return feed_forward_and_norm(
+            x,
+            ffn_dims=self.ffn_dims,
+            dropout=self.dropout,
+            dtype=self.dtype,
+            deterministic=deterministic,
+        )
 
 
-class ClassBranch(nn.Module):
+class ClassBranch(nn.Module, kw_only=True):
     """Linear, LN, ReLU, Linear, LN, ReLU, Linear(num_classes)."""
 
     embed_dims: int = 256
@@ -79,7 +93,7 @@ class ClassBranch(nn.Module):
         return nn.Dense(self.num_classes, bias_init=bias_init, dtype=self.dtype, name="logits")(x)
 
 
-class RegressionBranch(nn.Module):
+class RegressionBranch(nn.Module, kw_only=True):
     """Linear, ReLU, Linear, ReLU, Linear(code_size)."""
 
     embed_dims: int = 256
@@ -93,7 +107,7 @@ class RegressionBranch(nn.Module):
         return nn.Dense(self.code_size, dtype=self.dtype, name="code")(x)
 
 
-class DetectionHead(nn.Module):
+class DetectionHead(nn.Module, kw_only=True):
     """bev [B, H*W, C] -> cls_logits [L, B, Q, classes], box_code [L, B, Q, 10] (float32).
 
     box_code holds the SPEC 3 code with centres (cx, cy, cz) in metres: sigmoid of
@@ -105,10 +119,10 @@ class DetectionHead(nn.Module):
     embed_dims: int = 256
     num_heads: int = 8
     ffn_dims: int = 512
-    num_layers: int = 6
-    num_points: int = 4
+    num_decoder_layers: int = 6
+    decoder_points: int = 4
     num_classes: int = 10
-    pc_range: Sequence[float] = geometry.PC_RANGE
+    pc_range: Sequence[float] = constants.PC_RANGE
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
 
@@ -130,20 +144,25 @@ class DetectionHead(nn.Module):
         lo = jnp.asarray(self.pc_range[:3], jnp.float32)
         extent = jnp.asarray(self.pc_range[3:], jnp.float32) - lo
         all_logits, all_codes = [], []
-        for layer in range(self.num_layers):
+        for layer in range(self.num_decoder_layers):
             query = DecoderLayer(
-                c,
-                self.num_heads,
-                self.ffn_dims,
-                self.num_points,
-                self.dropout,
-                self.dtype,
+                embed_dims=c,
+                num_heads=self.num_heads,
+                ffn_dims=self.ffn_dims,
+                num_points=self.decoder_points,
+                dropout=self.dropout,
+                dtype=self.dtype,
                 name=f"layers_{layer}",
             )(query, query_pos, bev, bev_hw, reference[..., :2], deterministic)
-            logits = ClassBranch(c, self.num_classes, self.dtype, name=f"cls_branches_{layer}")(
-                query
-            )
-            code = RegressionBranch(c, 10, self.dtype, name=f"reg_branches_{layer}")(query)
+            logits = ClassBranch(
+                embed_dims=c,
+                num_classes=self.num_classes,
+                dtype=self.dtype,
+                name=f"cls_branches_{layer}",
+            )(query)
+            code = RegressionBranch(
+                embed_dims=c, code_size=10, dtype=self.dtype, name=f"reg_branches_{layer}"
+            )(query)
             code = code.astype(jnp.float32)
             # Refine in logit space: code slots (0, 1) move (x, y), slot 4 moves z.
             centre_logit = jnp.stack([code[..., 0], code[..., 1], code[..., 4]], -1)
@@ -162,7 +181,7 @@ class DetectionHead(nn.Module):
 HEATMAP_BIAS_INIT = -2.19
 
 
-class BEVHeatmapHead(nn.Module):
+class BEVHeatmapHead(nn.Module, kw_only=True):
     """Auxiliary dense head (not in the paper): per-class object-centre logits on the BEV,
     and optionally each centre cell's velocity.
 
@@ -178,7 +197,7 @@ class BEVHeatmapHead(nn.Module):
 
     num_classes: int = 10
     embed_dims: int = 256
-    velocity: bool = False
+    heatmap_velocity: bool = False
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
@@ -204,7 +223,7 @@ class BEVHeatmapHead(nn.Module):
                 "logits", "conv", self.num_classes, nn.initializers.constant(HEATMAP_BIAS_INIT)
             )
         }
-        if self.velocity:
+        if self.heatmap_velocity:
             outputs["velocity"] = branch("velocity", "velocity_conv", 2)
         return outputs
 
@@ -213,7 +232,7 @@ class BEVHeatmapHead(nn.Module):
 _mask_bias_init = nn.initializers.constant(-2.19)
 
 
-class MaskDecoderLayer(nn.Module):
+class MaskDecoderLayer(nn.Module, kw_only=True):
     """One layer of the mask decoder: class queries [B, S, C] attend to the BEV keys /
     values [B, H*W, C] with vanilla multi-head attention -> LN -> self-attention -> LN ->
     FFN -> LN. Returns (queries [B, S, C], attention logits [B, heads, S, H*W] float32)."""
@@ -237,23 +256,27 @@ class MaskDecoderLayer(nn.Module):
         attended = nn.Dense(c, dtype=self.dtype, name="out_proj")(attended)
         query = query + nn.Dropout(self.dropout)(attended, deterministic=deterministic)
         query = layer_norm("norm1", self.dtype)(query)
-        query = MultiHeadSelfAttention(c, heads, self.dropout, self.dtype, name="self_attn")(
-            query, query_pos, deterministic
-        )
+        query = MultiHeadSelfAttention(
+            embed_dims=c, num_heads=heads, dropout=self.dropout, dtype=self.dtype, name="self_attn"
+        )(query, query_pos, deterministic)
         query = layer_norm("norm2", self.dtype)(query)
-        query = FeedForward(c, self.ffn_dims, self.dropout, self.dtype, name="ffn")(
-            query, deterministic
+        query = feed_forward_and_norm(
+            query,
+            ffn_dims=self.ffn_dims,
+            dropout=self.dropout,
+            dtype=self.dtype,
+            deterministic=deterministic,
         )
-        return layer_norm("norm3", self.dtype)(query), logits
+        return query, logits
 
 
-class BEVSegmentationHead(nn.Module):
+class BEVSegmentationHead(nn.Module, kw_only=True):
     """Map segmentation head (paper appendix; SPEC 4): Panoptic SegFormer's mask decoder
     with one fixed, learned query per class.
 
     bev [B, H*W, C] (flat index = row * W + col) -> mask logits [L, B, S, H*W] float32, one
     set per decoder layer (deep supervision; the last is the prediction), S = num_classes
-    in `bevjax.eval.segmentation.SEG_CLASSES` order.
+    in `bevjax.constants.SEG_CLASSES` order.
 
     The BEV is the keys (plus its own learned positional encoding, as the encoder's) and
     the values. The masks come from the attention maps: layer l's mask logit
@@ -262,11 +285,11 @@ class BEVSegmentationHead(nn.Module):
     is its class.
     """
 
-    num_classes: int = 5
+    seg_classes: int = 5
     embed_dims: int = 256
     num_heads: int = 8
     ffn_dims: int = 512
-    num_layers: int = 2
+    seg_layers: int = 2
     dropout: float = 0.1
     dtype: jnp.dtype = jnp.float32
 
@@ -285,19 +308,19 @@ class BEVSegmentationHead(nn.Module):
         values = bev.astype(self.dtype)
         keys = (bev + pos[None]).astype(self.dtype)
         table = self.param(
-            "class_queries", nn.initializers.normal(1.0), (self.num_classes, 2 * channels)
+            "class_queries", nn.initializers.normal(1.0), (self.seg_classes, 2 * channels)
         )
-        query_pos = jnp.broadcast_to(table[None, :, :channels], (batch, self.num_classes, channels))
-        query = jnp.broadcast_to(table[None, :, channels:], (batch, self.num_classes, channels))
+        query_pos = jnp.broadcast_to(table[None, :, :channels], (batch, self.seg_classes, channels))
+        query = jnp.broadcast_to(table[None, :, channels:], (batch, self.seg_classes, channels))
         query_pos, query = query_pos.astype(self.dtype), query.astype(self.dtype)
         maps, masks = [], []
-        for layer in range(self.num_layers):
+        for layer in range(self.seg_layers):
             query, logits = MaskDecoderLayer(
-                self.embed_dims,
-                self.num_heads,
-                self.ffn_dims,
-                self.dropout,
-                self.dtype,
+                embed_dims=self.embed_dims,
+                num_heads=self.num_heads,
+                ffn_dims=self.ffn_dims,
+                dropout=self.dropout,
+                dtype=self.dtype,
                 name=f"layers_{layer}",
             )(query, query_pos, keys, values, deterministic)
             maps.append(logits)
@@ -313,7 +336,7 @@ def decode_detections(
     cls_logits: jax.Array,
     box_code: jax.Array,
     max_detections: int = 300,
-    post_center_range: Sequence[float] = geometry.POST_CENTER_RANGE,
+    post_center_range: Sequence[float] = constants.POST_CENTER_RANGE,
 ) -> dict[str, jax.Array]:
     """NMS-free decode of one layer's outputs (use the last).
 

@@ -32,7 +32,7 @@ def nearest_resize(x: jax.Array, size: tuple[int, int]) -> jax.Array:
     return jnp.take(jnp.take(x, rows, axis=1), cols, axis=2)
 
 
-class FPN(nn.Module):
+class FPN(nn.Module, kw_only=True):
     """features: list of [B, H_i, W_i, C_i] (finest first) -> list of `num_outs` levels."""
 
     out_channels: int = 256

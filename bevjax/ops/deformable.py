@@ -12,11 +12,11 @@ weight is folded into the bilinear weight, and one gather of rows plus a weighte
 the output. Level offsets and the head are folded into the row index, so the four corners of
 every point of every level of every head are read by a single gather ("packed").
 
-The default implementation (`chunked`) walks the (batch, query) rows in fixed-size chunks
-so memory stays at inputs + outputs + one chunk, forward and backward (custom VJP: the value
-gradient is a chunked scatter-add). `bilinear_sample` is its one-level, one-head,
-one-point case. Unchunked layouts (one gather vs four, vmap vs lax.map over heads) stay
-selectable through `impl=` for `experiments/benchmarks/ops.py`.
+The implementation walks the (batch, query) rows in fixed-size chunks so memory stays at
+inputs + outputs + one chunk, forward and backward (custom VJP: the value gradient is a
+chunked scatter-add). `bilinear_sample` is its one-level, one-head, one-point case. The
+unchunked layouts it was measured against (one gather vs four, vmap vs lax.map over heads,
+autodiff through a rematerialised scan) live in `experiments/benchmarks/ops.py`.
 
 Precision: corner positions and weights are always computed in float32 (a bfloat16 pixel
 coordinate on a 200-pixel-wide map is off by up to half a pixel), and the weighted sum
@@ -29,16 +29,6 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-
-# Implementations of multi_scale_deformable_attention (`IMPLS`, defined further down).
-#   packed_vmap:  corners of all levels and points in one gather; vmap over batch and heads
-#   packed_map:   same gather; lax.map over heads (vmap over batch inside)
-#   corners_vmap: one gather per bilinear corner (four gathers); vmap over batch and heads
-#   corners_map:  four gathers; lax.map over heads
-#   chunked:      packed gather over (batch, query) rows in bounded-memory chunks, custom
-#                 VJP (chunked scatter-add value gradient); the default
-#   chunked_remat: same forward, autodiff through a rematerialised scan
-DEFAULT_IMPL = "chunked"
 
 
 def _corner_indices_and_weights(
@@ -80,8 +70,11 @@ def _corner_indices_and_weights(
 
 
 def _at_least_float32(*dtypes) -> jnp.dtype:
-    """float32 for bfloat16/float16/float32 inputs; float64 only if an input is float64."""
-    return jnp.result_type(jnp.float32, *dtypes)
+    """float32 for bfloat16/float16/float32 inputs; float64 only if an input is float64
+    (and x64 is enabled). Chosen explicitly rather than by promotion, which is an error
+    between bfloat16 and float32 under jax_numpy_dtype_promotion='strict'."""
+    wide = any(jnp.dtype(d) == jnp.float64 for d in dtypes)
+    return jax.dtypes.canonicalize_dtype(jnp.float64 if wide else jnp.float32)
 
 
 def _gather_rows(value: jax.Array, indices: jax.Array) -> jax.Array:
@@ -138,72 +131,10 @@ def _check_spatial_shape(shape: Sequence[int], name: str) -> tuple[int, int]:
     return height, width
 
 
-def _packed_indices_and_weights(
-    spatial_shapes: tuple[tuple[int, int], ...],
-    sampling_locations: jax.Array,
-    attention_weights: jax.Array,
-) -> tuple[jax.Array, jax.Array]:
-    """Row indices into the concatenated levels and combined weights, heads first.
-
-    sampling_locations [bs, nq, heads, L, P, 2], attention_weights [bs, nq, heads, L, P] ->
-    indices [bs, heads, nq, L*P*4] int32, weights [bs, heads, nq, L*P*4] float32.
-    """
-    bs, nq, heads, levels, points, _ = sampling_locations.shape
-    level_indices, level_weights = [], []
-    start = 0
-    for level, (height, width) in enumerate(spatial_shapes):
-        idx, w = _corner_indices_and_weights(sampling_locations[:, :, :, level], height, width)
-        level_indices.append(idx + start)
-        level_weights.append(w)
-        start += height * width
-    indices = jnp.stack(level_indices, axis=3)  # [bs, nq, heads, L, P, 4]
-    weights = jnp.stack(level_weights, axis=3)
-    weights = weights * attention_weights.astype(weights.dtype)[..., None]
-    indices = indices.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
-    weights = weights.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
-    return indices, weights
-
-
-def _weighted_gather(value: jax.Array, indices: jax.Array, weights: jax.Array) -> jax.Array:
-    """value [S, dh], indices/weights [nq, K] -> [nq, dh] float32 = sum_k w * value[idx]."""
-    accumulate = _at_least_float32(value.dtype, weights.dtype)
-    rows = _gather_rows(value, indices).astype(accumulate)  # [nq, K, dh]
-    return jnp.einsum("qk,qkd->qd", weights, rows, precision=jax.lax.Precision.HIGHEST)
-
-
-def _corner_wise_gather(value: jax.Array, indices: jax.Array, weights: jax.Array) -> jax.Array:
-    """Same as `_weighted_gather` but one gather per bilinear corner (K = L*P*4, corner last)."""
-    nq, k = indices.shape
-    indices = indices.reshape(nq, k // 4, 4)
-    weights = weights.reshape(nq, k // 4, 4)
-    out = _weighted_gather(value, indices[..., 0], weights[..., 0])
-    for corner in range(1, 4):
-        out = out + _weighted_gather(value, indices[..., corner], weights[..., corner])
-    return out
-
-
-def _over_batch_and_heads_vmap(per_head):
-    # value [bs, heads, S, dh], indices/weights [bs, heads, nq, K] -> [bs, heads, nq, dh]
-    return jax.vmap(jax.vmap(per_head))
-
-
-def _over_heads_map(per_head):
-    def run(value, indices, weights):
-        per_batch = jax.vmap(per_head)
-        # lax.map walks the leading axis: put heads first.
-        out = jax.lax.map(
-            lambda args: per_batch(*args),
-            (value.swapaxes(0, 1), indices.swapaxes(0, 1), weights.swapaxes(0, 1)),
-        )
-        return out.swapaxes(0, 1)
-
-    return run
-
-
 # ---------------------------------------------------------------- chunked, bounded memory
 #
-# XLA on CPU does not fuse a gather into the reduction that consumes it, so the unchunked
-# implementations above materialise every gathered row ([bs, heads, nq, L*P*4, dh] floats,
+# XLA on CPU does not fuse a gather into the reduction that consumes it, so one gather over
+# all queries at once materialises every gathered row ([bs, heads, nq, L*P*4, dh] floats,
 # 8 GiB at the base SCA shape) and every corner index and weight (1 GiB more). The chunked
 # form walks the (batch, query) rows in chunks with lax.map (a scan) and computes corner
 # indices, weights and gathered rows inside the chunk, so no more than one chunk of them is
@@ -213,9 +144,9 @@ def _over_heads_map(per_head):
 # Its custom VJP keeps that bound in the backward pass: per chunk it recomputes indices and
 # weights, takes the weight gradient as <gathered row, output cotangent> and pulls it back
 # to locations and attention weights, and scatter-adds (weight * cotangent) rows into a
-# float32 value-gradient carry. Plain autodiff of the scan (`chunked_remat` with the body
-# rematerialised) gives the same numbers; without remat it would save every chunk's gathered
-# rows as residuals.
+# float32 value-gradient carry. Plain autodiff of the scan with the body rematerialised
+# (`chunked_remat` in experiments/benchmarks/ops.py) gives the same numbers;
+# without remat it would save every chunk's gathered rows as residuals.
 
 # Gathered floats per chunk; None picks per backend at trace time. On CPU, chunks of about
 # 4 MiB of gathered rows were fastest (cache-sized; 2**22 and 2**24 were 1.5-3x slower on
@@ -315,7 +246,7 @@ def _rows_and_chunks(value, sampling_locations, attention_weights):
     return num_rows, rows_per_chunk, num_chunks, chunks
 
 
-def _msda_scan(spatial_shapes, value, sampling_locations, attention_weights, remat=False):
+def _msda_scan(spatial_shapes, value, sampling_locations, attention_weights):
     bs, _, heads, dh = value.shape
     nq = sampling_locations.shape[1]
     num_rows, _, _, chunks = _rows_and_chunks(value, sampling_locations, attention_weights)
@@ -323,7 +254,7 @@ def _msda_scan(spatial_shapes, value, sampling_locations, attention_weights, rem
     def body(chunk):
         return _chunk_forward(spatial_shapes, value, *chunk)
 
-    out = jax.lax.map(jax.checkpoint(body) if remat else body, chunks)
+    out = jax.lax.map(body, chunks)
     return _unchunked(out, num_rows).reshape(bs, nq, heads * dh)
 
 
@@ -379,30 +310,12 @@ def _msda_chunked_bwd(spatial_shapes, residuals, cotangent):
 
 _msda_chunked.defvjp(_msda_chunked_fwd, _msda_chunked_bwd)
 
-# Implementations that take the op's own arguments (spatial_shapes, value, locations, weights).
-_CHUNKED_IMPLS = {
-    "chunked": _msda_chunked,
-    "chunked_remat": partial(_msda_scan, remat=True),
-}
-
-
-# Implementations over precomputed [bs, heads, nq, L*P*4] indices and weights.
-_PACKED_IMPLS = {
-    "packed_vmap": _over_batch_and_heads_vmap(_weighted_gather),
-    "packed_map": _over_heads_map(_weighted_gather),
-    "corners_vmap": _over_batch_and_heads_vmap(_corner_wise_gather),
-    "corners_map": _over_heads_map(_corner_wise_gather),
-}
-IMPLS = (*_CHUNKED_IMPLS, *_PACKED_IMPLS)
-
 
 def multi_scale_deformable_attention(
     value: jax.Array,
     spatial_shapes: Sequence[tuple[int, int]],
     sampling_locations: jax.Array,
     attention_weights: jax.Array,
-    *,
-    impl: str = DEFAULT_IMPL,
 ) -> jax.Array:
     """Multi-scale deformable attention (the reference `multi_scale_deformable_attn_pytorch`).
 
@@ -416,7 +329,6 @@ def multi_scale_deformable_attention(
       spatial_shapes: static sequence of (H_l, W_l), one per level.
       sampling_locations: [bs, nq, heads, levels, points, 2] normalised (x, y).
       attention_weights: [bs, nq, heads, levels, points].
-      impl: one of `IMPLS` (same result; different gather layout, for benchmarking).
 
     Returns:
       [bs, nq, heads * dh] in value.dtype (heads major, then dh), accumulated in float32.
@@ -429,8 +341,6 @@ def multi_scale_deformable_attention(
     value = jnp.asarray(value)
     sampling_locations = jnp.asarray(sampling_locations)
     attention_weights = jnp.asarray(attention_weights)
-    if impl not in IMPLS:
-        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     total = sum(h * w for h, w in shapes)
     levels = len(shapes)
     if value.ndim != 4 or value.shape[1] != total:
@@ -438,7 +348,7 @@ def multi_scale_deformable_attention(
             f"value must have shape [bs, sum(H_l*W_l)={total}, heads, dh] for spatial_shapes "
             f"{shapes}, got {value.shape}"
         )
-    bs, _, heads, dh = value.shape
+    bs, _, heads, _ = value.shape
     if (
         sampling_locations.ndim != 6
         or sampling_locations.shape[0] != bs
@@ -458,11 +368,5 @@ def multi_scale_deformable_attention(
             f"{list(expected)}, got {attention_weights.shape}"
         )
 
-    if impl in _CHUNKED_IMPLS:
-        out = _CHUNKED_IMPLS[impl](shapes, value, sampling_locations, attention_weights)
-        return out.astype(value.dtype)
-    indices, weights = _packed_indices_and_weights(shapes, sampling_locations, attention_weights)
-    value_by_head = value.transpose(0, 2, 1, 3)  # [bs, heads, S, dh]
-    out = _PACKED_IMPLS[impl](value_by_head, indices, weights)  # [bs, heads, nq, dh] float32
-    out = out.transpose(0, 2, 1, 3).reshape(bs, nq, heads * dh)
+    out = _msda_chunked(shapes, value, sampling_locations, attention_weights)
     return out.astype(value.dtype)

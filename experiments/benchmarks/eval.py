@@ -1,7 +1,7 @@
 """Evaluation time of the nuScenes detection metrics (`bench.py --mode=eval`).
 
-  python -m experiments.bench --mode=eval                       # 6019 samples x 300
-  python -m experiments.bench --mode=eval --eval_samples=500    # quick
+  python -m experiments.benchmarks.eval                       # 6019 samples x 300
+  python -m experiments.benchmarks.eval --eval_samples=500    # quick
 
 Synthetic val-sized data in the official result format: `eval_gt` GT boxes per sample
 (classes in nuScenes-like proportions) and `eval_predictions` detections per sample
@@ -14,7 +14,7 @@ import os
 import time
 
 import numpy as np
-from absl import flags
+from absl import app, flags
 
 from bevjax.eval import detection as det
 
@@ -134,3 +134,7 @@ def main():
         print(f"{name:<46}{seconds:>10.2f}")
     print(f"{'evaluate() end to end':<46}{total:>10.2f}")
     print(f"mAP {result['mAP']:.4f}  NDS {result['NDS']:.4f}")
+
+
+if __name__ == "__main__":
+    app.run(lambda argv: main())

@@ -1,8 +1,8 @@
 """Loader throughput: frames/s through JPEG decode + transforms at the tiny preset's size.
 
-  python -m experiments.bench --mode=loader
-  python -m experiments.bench --mode=loader --loader_workers=0,1,2 --loader_batches=20
-  python -m experiments.bench --mode=loader --loader_root=/data/nuscenes --loader_source=nuscenes
+  python -m experiments.benchmarks.loader
+  python -m experiments.benchmarks.loader --loader_workers=0,1,2 --loader_batches=20
+  python -m experiments.benchmarks.loader --loader_root=/data/nuscenes --loader_source=nuscenes
 
 Without --loader_root a small synthetic set is generated first (in a temporary
 directory) with 800x450 images (scale 0.5), the size the tiny preset trains on, so the
@@ -20,7 +20,7 @@ import tempfile
 import time
 
 import numpy as np
-from absl import flags
+from absl import app, flags
 
 from bevjax.config import get_config
 from bevjax.data import generate_synthetic, loader, make_source
@@ -57,7 +57,7 @@ def main() -> None:
     config.data.root = root
     config.train.batch_size = FLAGS.loader_batch_size
     source = make_source(config, None)
-    clip = int(config.data.clip_length or config.train.clip_length)
+    clip = int(config.train.clip_length)
     h, w = config.data.image_hw
     print(
         f"source: {len(source)} frames, preset {FLAGS.loader_preset}: images -> {h}x{w}, "
@@ -101,3 +101,7 @@ def main() -> None:
         print(f"{name:<18} {count:>7d} {seconds:8.2f} {_rate(count, seconds)}")
     if tmp is not None:
         tmp.cleanup()
+
+
+if __name__ == "__main__":
+    app.run(lambda argv: main())

@@ -1,7 +1,7 @@
 """BEV encoder latency for the paper's model-scale configurations (paper Tab. latency).
 
-  python -m experiments.bench --mode=model                          # 1/4-scale images, CPU
-  python -m experiments.bench --mode=model --model_image_scale=1.0 --model_reps=5   # GPU
+  python -m experiments.benchmarks.model                          # 1/4-scale images, CPU
+  python -m experiments.benchmarks.model --model_image_scale=1.0 --model_reps=5   # GPU
 
 Times the jitted forward of the BEV encoder alone (BEVFormer column of the table: TSA + SCA
 layers, no backbone, no head) on random FPN features of the base model's image pyramid
@@ -21,9 +21,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import flags
+from absl import app, flags
 
-from bevjax import geometry
+from bevjax import poses
 from bevjax.config import get_config
 from bevjax.model import BEVFormer, build_model
 
@@ -72,7 +72,7 @@ def _inputs(config, rng):
         )
         for s in strides
     ]
-    rig = geometry.nuscenes_like_rig(width / 1600)
+    rig = poses.nuscenes_like_rig(width / 1600)
     lidar2img = jnp.asarray(rig["ego2img"][None], jnp.float32)
     num_query = m.bev_hw[0] * m.bev_hw[1]
     history = jnp.asarray(rng.normal(size=(1, num_query, 256)), jnp.float32)
@@ -82,7 +82,7 @@ def _inputs(config, rng):
 def main():
     flags_ = flags.FLAGS
     scale = flags_.model_image_scale
-    rig_hw = geometry.nuscenes_like_rig(scale)["image_hw"]
+    rig_hw = poses.nuscenes_like_rig(scale)["image_hw"]
     image_hw = tuple(int(math.ceil(s / 32) * 32) for s in rig_hw)  # padded to 32
     print(
         f"device: {jax.devices()[0].device_kind} x{jax.device_count()}, "
@@ -134,3 +134,7 @@ def main():
             f"{m.num_encoder_layers} | {m.sca_capacity or 'dense'} | {ms:.0f} | {ratio} | "
             f"{paper:.0f} | {paper / 130.0:.2f} | {overflow} |"
         )
+
+
+if __name__ == "__main__":
+    app.run(lambda argv: main())

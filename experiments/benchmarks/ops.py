@@ -1,8 +1,22 @@
 """Deformable attention op: forward and forward+backward time and memory per implementation.
 
-  python -m experiments.bench --mode=ops                          # tiny and base shapes
-  python -m experiments.bench --mode=ops --ops_shapes=tiny --ops_reps=5
-  python -m experiments.bench --mode=ops --ops_shapes=base_sca --ops_impls=packed_vmap
+`chunked` is the library op (`bevjax.ops.multi_scale_deformable_attention`: bounded-
+memory chunks of (batch, query) rows, custom VJP); the other layouts it was measured
+against live here (`VARIANTS`), not in the library, and `tests/test_deformable.py`
+checks each against the slow reference:
+
+  chunked:       `bevjax.ops.multi_scale_deformable_attention` itself (the baseline)
+  chunked_remat: the same chunked forward, autodiff through a rematerialised scan
+  packed_vmap:   corners of all levels and points in one gather; vmap over batch and heads
+  packed_map:    same gather; lax.map over heads (vmap over batch inside)
+  corners_vmap:  one gather per bilinear corner (four gathers); vmap over batch and heads
+  corners_map:   four gathers; lax.map over heads
+
+Every entry of `VARIANTS` takes the library op's arguments and returns its output.
+
+  python -m experiments.benchmarks.ops                          # tiny and base shapes
+  python -m experiments.benchmarks.ops --ops_shapes=tiny --ops_reps=5
+  python -m experiments.benchmarks.ops --ops_shapes=base_sca --ops_impls=packed_vmap
 
 Shapes (SPEC 1; dh = 256 / 8 heads = 32). SCA runs the six cameras as the batch with a
 static capacity of hit queries per camera; TSA runs the two queues (history, current) as
@@ -22,13 +36,147 @@ attention weights of <output, fixed random cotangent>.
 """
 
 import time
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import flags
+from absl import app, flags
 
-from bevjax.ops.deformable import IMPLS, multi_scale_deformable_attention
+from bevjax.ops import multi_scale_deformable_attention
+from bevjax.ops.deformable import (
+    _at_least_float32,
+    _chunk_forward,
+    _corner_indices_and_weights,
+    _gather_rows,
+    _rows_and_chunks,
+    _unchunked,
+)
+
+# ---------------------------------------------------------------- chunked, remat autodiff
+
+
+def _chunked_remat(value, spatial_shapes, sampling_locations, attention_weights):
+    """The library's chunked forward without its custom VJP: plain autodiff of the scan with
+    the body rematerialised (without remat it would keep every chunk's gathered rows)."""
+    shapes = _static_shapes(spatial_shapes)
+    value, sampling_locations, attention_weights = (
+        jnp.asarray(x) for x in (value, sampling_locations, attention_weights)
+    )
+    bs, _, heads, dh = value.shape
+    nq = sampling_locations.shape[1]
+    num_rows, _, _, chunks = _rows_and_chunks(value, sampling_locations, attention_weights)
+
+    @jax.checkpoint
+    def body(chunk):
+        return _chunk_forward(shapes, value, *chunk)
+
+    out = jax.lax.map(body, chunks)
+    return _unchunked(out, num_rows).reshape(bs, nq, heads * dh).astype(value.dtype)
+
+
+# ---------------------------------------------------------------- unchunked, heads first
+
+
+def _packed_indices_and_weights(
+    spatial_shapes: tuple[tuple[int, int], ...],
+    sampling_locations: jax.Array,
+    attention_weights: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Row indices into the concatenated levels and combined weights, heads first.
+
+    sampling_locations [bs, nq, heads, L, P, 2], attention_weights [bs, nq, heads, L, P] ->
+    indices [bs, heads, nq, L*P*4] int32, weights [bs, heads, nq, L*P*4] float32.
+    """
+    bs, nq, heads, levels, points, _ = sampling_locations.shape
+    level_indices, level_weights = [], []
+    start = 0
+    for level, (height, width) in enumerate(spatial_shapes):
+        idx, w = _corner_indices_and_weights(sampling_locations[:, :, :, level], height, width)
+        level_indices.append(idx + start)
+        level_weights.append(w)
+        start += height * width
+    indices = jnp.stack(level_indices, axis=3)  # [bs, nq, heads, L, P, 4]
+    weights = jnp.stack(level_weights, axis=3)
+    weights = weights * attention_weights.astype(weights.dtype)[..., None]
+    indices = indices.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
+    weights = weights.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
+    return indices, weights
+
+
+def _weighted_gather(value: jax.Array, indices: jax.Array, weights: jax.Array) -> jax.Array:
+    """value [S, dh], indices/weights [nq, K] -> [nq, dh] float32 = sum_k w * value[idx]."""
+    accumulate = _at_least_float32(value.dtype, weights.dtype)
+    rows = _gather_rows(value, indices).astype(accumulate)  # [nq, K, dh]
+    return jnp.einsum("qk,qkd->qd", weights, rows, precision=jax.lax.Precision.HIGHEST)
+
+
+def _corner_wise_gather(value: jax.Array, indices: jax.Array, weights: jax.Array) -> jax.Array:
+    """Same as `_weighted_gather` but one gather per bilinear corner (K = L*P*4, corner last)."""
+    nq, k = indices.shape
+    indices = indices.reshape(nq, k // 4, 4)
+    weights = weights.reshape(nq, k // 4, 4)
+    out = _weighted_gather(value, indices[..., 0], weights[..., 0])
+    for corner in range(1, 4):
+        out = out + _weighted_gather(value, indices[..., corner], weights[..., corner])
+    return out
+
+
+def _over_batch_and_heads_vmap(per_head):
+    # value [bs, heads, S, dh], indices/weights [bs, heads, nq, K] -> [bs, heads, nq, dh]
+    return jax.vmap(jax.vmap(per_head))
+
+
+def _over_heads_map(per_head):
+    def run(value, indices, weights):
+        per_batch = jax.vmap(per_head)
+        # lax.map walks the leading axis: put heads first.
+        out = jax.lax.map(
+            lambda args: per_batch(*args),
+            (value.swapaxes(0, 1), indices.swapaxes(0, 1), weights.swapaxes(0, 1)),
+        )
+        return out.swapaxes(0, 1)
+
+    return run
+
+
+def _heads_first(over_heads) -> Callable:
+    """Wrap a [bs, heads, ...] gather layout into the op's signature."""
+
+    def msda(value, spatial_shapes, sampling_locations, attention_weights):
+        shapes = _static_shapes(spatial_shapes)
+        value, sampling_locations, attention_weights = (
+            jnp.asarray(x) for x in (value, sampling_locations, attention_weights)
+        )
+        bs, _, heads, dh = value.shape
+        nq = sampling_locations.shape[1]
+        indices, weights = _packed_indices_and_weights(
+            shapes, sampling_locations, attention_weights
+        )
+        value_by_head = value.transpose(0, 2, 1, 3)  # [bs, heads, S, dh]
+        out = over_heads(value_by_head, indices, weights)  # [bs, heads, nq, dh] float32
+        out = out.transpose(0, 2, 1, 3).reshape(bs, nq, heads * dh)
+        return out.astype(value.dtype)
+
+    return msda
+
+
+def _static_shapes(spatial_shapes: Sequence[Sequence[int]]) -> tuple[tuple[int, int], ...]:
+    return tuple((int(h), int(w)) for h, w in spatial_shapes)
+
+
+VARIANTS: dict[str, Callable] = {
+    "chunked": multi_scale_deformable_attention,
+    "chunked_remat": _chunked_remat,
+    "packed_vmap": _heads_first(_over_batch_and_heads_vmap(_weighted_gather)),
+    "packed_map": _heads_first(_over_heads_map(_weighted_gather)),
+    "corners_vmap": _heads_first(_over_batch_and_heads_vmap(_corner_wise_gather)),
+    "corners_map": _heads_first(_over_heads_map(_corner_wise_gather)),
+}
+IMPLS = tuple(VARIANTS)
+
+
+# ------------------------------------------------------------------------ benchmark
 
 # name: (batch, queries, heads, dh, points, level shapes)
 SHAPES = {
@@ -95,9 +243,10 @@ def bench_one(
     name: str, impl: str, dtype, reps: int, backward: bool, memory_only: bool, max_mib: int
 ):
     shapes, (value, locations, weights, cotangent) = make_inputs(name, dtype)
+    msda = VARIANTS[impl]
 
     def forward(value, locations, weights):
-        return multi_scale_deformable_attention(value, shapes, locations, weights, impl=impl)
+        return msda(value, shapes, locations, weights)
 
     def forward_backward(value, locations, weights, cotangent):
         out, pullback = jax.vjp(forward, value, locations, weights)
@@ -162,3 +311,7 @@ def main() -> None:
                 f"{_fmt_mib(row.get('bwd_mem')):>13}",
                 flush=True,
             )
+
+
+if __name__ == "__main__":
+    app.run(lambda argv: main())

@@ -1,6 +1,6 @@
 """Peak host memory of one train step vs clip length (history frames are forward-only).
 
-  python -m experiments.bench --mode=train [--train_clip_lengths=1,2,3,4]
+  python -m experiments.benchmarks.train [--train_clip_lengths=1,2,3,4]
 
 Each clip length runs in its own process (a fresh heap, its own compilation): the
 process compiles the nano train step on one CPU device ahead of time, then runs it
@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 
-from absl import flags
+from absl import app, flags
 
 _CLIP_LENGTHS = flags.DEFINE_string(
     "train_clip_lengths", "1,2,3,4", "Comma-separated clip lengths to measure."
@@ -36,11 +36,11 @@ def _synthetic_clip(config, clip_length: int, batch: int) -> dict:
     """A clip batch in the frame contract on the nuScenes-like rig (random pixels)."""
     import numpy as np
 
-    from bevjax import geometry
+    from bevjax import poses
 
     rng = np.random.default_rng(0)
     height, width = config.model.image_hw
-    rig = geometry.nuscenes_like_rig(width / 1600)
+    rig = poses.nuscenes_like_rig(width / 1600)
     max_gt = 32
     bev2global = np.broadcast_to(np.eye(4), (batch, clip_length, 4, 4)).copy()
     bev2global[..., 0, 3] = np.arange(clip_length)[None, :] * 2.0
@@ -153,5 +153,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    # Child process: `python -m experiments.benchmarks.train PRESET CLIP_LENGTH BATCH`.
-    print(json.dumps(measure(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))), flush=True)
+    if len(sys.argv) == 4 and not sys.argv[1].startswith("-"):
+        # Child process: `python -m experiments.benchmarks.train PRESET CLIP_LENGTH BATCH`.
+        print(json.dumps(measure(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))), flush=True)
+    else:
+        app.run(lambda argv: main())

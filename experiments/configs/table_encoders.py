@@ -6,14 +6,14 @@ r"""Paper Table 5 (BEVFormer-S with different spatial cross-attention, nuScenes 
 Rows: `global` (vanilla attention over the hit views; as the paper: bfloat16 compute
 in place of fp16, single-scale features, 100x100 BEV), `points` (deformable attention
 at the reference points only: no offsets, uniform weights), `local` (deformable, the
-default). All static (temporal=False, single frames). Options: see paper_tables.py.
+default). All static (temporal=False, single frames). Options: see `bevjax.config.table_row_config`.
 """
 
 from __future__ import annotations
 
 import ml_collections
 
-from experiments.configs import paper_tables
+from bevjax import config as config_lib
 
 ROWS = ("global", "points", "local")
 PAPER = {
@@ -25,12 +25,11 @@ CAPTION = "Table 5: BEVFormer-S, spatial cross-attention"
 
 
 def get_config(arg: str = "local") -> ml_collections.ConfigDict:
-    row, options = paper_tables.parse(arg, ROWS, "table_encoders.py")
-    config = paper_tables.base_experiment(options)
-    paper_tables.set_frames(config, 1)
+    row, options, config = config_lib.table_row_config(arg, ROWS, "table_encoders.py")
+    config_lib.set_frames(config, 1)
     m = config.model
     m.sca = row
-    if row == "global" and not set(options) & set(paper_tables.WORLDS):
+    if row == "global" and not set(options) & set(config_lib.TABLE_WORLDS):
         m.dtype = "bfloat16"
         m.backbone_out_indices, m.fpn_levels = (3,), 1
         m.bev_hw = (100, 100)

@@ -5,14 +5,14 @@ r"""Paper Table 6a (frames per training clip, nuScenes val, BEVFormer base).
 
 Row n trains on clips of n frames: n - 1 history keyframes drawn from the previous n
 (4 frames: 3 of the previous 4, SPEC 5), evaluated streaming as always. Row 1 has no
-history: the static model. Options after a comma: see paper_tables.py.
+history: the static model. Options after a comma: see `bevjax.config.table_row_config`.
 """
 
 from __future__ import annotations
 
 import ml_collections
 
-from experiments.configs import paper_tables
+from bevjax import config as config_lib
 
 ROWS = ("1", "2", "3", "4", "5")
 PAPER = {
@@ -26,7 +26,6 @@ CAPTION = "Table 6a: frames per training clip"
 
 
 def get_config(arg: str = "4") -> ml_collections.ConfigDict:
-    row, options = paper_tables.parse(arg, ROWS, "table_frames.py")
-    config = paper_tables.base_experiment(options)
-    paper_tables.set_frames(config, int(row))
+    row, options, config = config_lib.table_row_config(arg, ROWS, "table_frames.py")
+    config_lib.set_frames(config, int(row))
     return config
