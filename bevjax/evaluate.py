@@ -97,21 +97,35 @@ def evaluate_detections(
     frames: Iterable[Mapping[str, np.ndarray]],
     predict_fn=None,
     keep_frames: int = 0,
+    *,
+    history: bool = True,
+    zero_velocity: bool = False,
 ) -> tuple[dict[str, Any], dict[str, list], list[tuple[dict, dict]]]:
     """Stream `frames` (batches of one [1, ...], the history state carried) through
     `predict` and score them with the nuScenes detection metrics (+ BEV IoU where the
     frames carry `gt_seg` and the model a segmentation head).
 
+    Two controls of the temporal design: `history=False` starts every frame from an
+    empty state (the history zeroed: a model that reads it must get worse);
+    `zero_velocity=True` scores the detections with vx = vy = 0 (a model whose mAVE is no
+    better than that carries no velocity information).
+
     Returns (metrics of `bevjax.eval.detection.evaluate`, detections in the result
     format, the first `keep_frames` (frame, detections) pairs for pictures).
     """
     predict_fn = predict_fn or predict_lib.make_predict_fn(config)
-    state = predict_lib.init_state(config, 1)
+    empty_state = predict_lib.init_state(config, 1)
+    state = empty_state
     results, gt, ego_translations, kept = {}, {}, {}, []
     seg_iou = segmentation.BEVIoU(threshold=float(config.eval.segmentation_threshold))
     for batch in frames:
+        if not history:
+            state = empty_state
         detections, state = predict_fn(variables, state, predict_lib.model_inputs(batch))
         detections = jax.tree.map(lambda x: np.asarray(x)[0], detections)
+        if zero_velocity:
+            detections["boxes"] = detections["boxes"].copy()
+            detections["boxes"][:, 7:9] = 0.0
         frame = {k: np.asarray(v)[0] for k, v in batch.items()}
         if "seg" in detections and "gt_seg" in frame:
             seg_iou.update(detections["seg"][None], frame["gt_seg"][None].astype(bool))
@@ -125,10 +139,20 @@ def evaluate_detections(
             kept.append((dict(frame), detections))
     if not gt:
         raise ValueError("evaluation: no held-out frames (check config.data and the split)")
-    metrics = detection.evaluate(gt, results, ego_translations or None)
+    metrics = detection.evaluate(
+        gt, results, ego_translations or None, config=detection_config(config)
+    )
     if seg_iou.num_samples:
         metrics["segmentation_iou"] = seg_iou.compute()
     return metrics, results, kept
+
+
+def detection_config(config: ml_collections.ConfigDict) -> detection.DetectionConfig:
+    """`config.eval.detection` as the metrics' `DetectionConfig` (detection_cvpr_2019 by
+    default)."""
+    knobs = dict(config.eval.detection)
+    knobs["dist_ths"] = tuple(knobs["dist_ths"])
+    return detection.DetectionConfig(**knobs)
 
 
 def summary(metrics: Mapping[str, Any]) -> dict[str, float]:

@@ -1,0 +1,240 @@
+r"""Does the history pay off? Temporal vs static nano, with controls, over several seeds.
+
+  python -m experiments.temporal_gain --seeds 3 --out runs/temporal_gain
+  python -m experiments.temporal_gain --seeds 1 --steps 4 --preset smoke --out /tmp/tg
+
+For each seed (the model initialisation and the data order; the synthetic world is the
+same), trains the temporal model and the static one (BEVFormer-S: `model.temporal=False`,
+single frames) with the same budget on the same data, then evaluates on the held-out
+scenes (the history carried frame to frame, as in `make demo`):
+
+  temporal                   the temporal model
+  temporal_history_zeroed    the same, every frame from an empty state (no history)
+  temporal_velocity_zeroed   the same detections with vx = vy = 0
+  static                     the static model
+
+A model that reads its history must lose mAVE and NDS when it is zeroed, and its mAVE
+must beat that of its own detections with the velocities zeroed (otherwise its velocity
+output carries no information). Also measured: how far the objects of the held-out
+scenes move between keyframes, in metres and in BEV cells of the model's grid.
+
+Writes DIR/results.json ({"config", "steps", "seeds", "runs": [{"seed", "variant", NDS,
+mAP, mATE, ..., mAVE}], "summary", "world_motion"}) and DIR/results.md. Runs live in
+DIR/seed_S/{temporal,static}/ (`bevjax.loop.train_and_evaluate`: an interrupted run
+resumes from its last checkpoint; a finished one is evaluated again, not retrained).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import ml_collections
+import numpy as np
+from absl import app, flags
+
+from bevjax import checkpoint as checkpoint_lib
+from bevjax import config as config_lib
+from bevjax import constants, loop
+from bevjax import evaluate as evaluate_lib
+
+_SEEDS = flags.DEFINE_integer("seeds", 3, "Number of seeds (0, 1, ...).")
+_STEPS = flags.DEFINE_integer("steps", 1200, "Training steps of each model (the demo's).")
+_PRESET = flags.DEFINE_enum("preset", "nano", ("nano", "smoke"), "Synthetic preset.")
+_OUT = flags.DEFINE_string("out", None, "Output directory.")
+_SET = flags.DEFINE_multi_string("set", [], "KEY=VALUE config override for both models.")
+
+VARIANTS = ("temporal", "temporal_history_zeroed", "temporal_velocity_zeroed", "static")
+
+
+def variant_configs(
+    preset: str, steps: int, seed: int, overrides: Mapping[str, Any] | None = None
+) -> dict[str, ml_collections.ConfigDict]:
+    """{'temporal', 'static'}: the synthetic preset with `steps` and `seed`, identical
+    but for the history (static: temporal=False, clips of one frame)."""
+    configs = {}
+    for name in ("temporal", "static"):
+        config = config_lib.synthetic_config(preset, steps=steps)
+        config.seed = int(seed)
+        config.train.checkpoint_every = max(steps // 2, 1)
+        if name == "static":
+            config.model.temporal = False
+            config.train.clip_length = 1
+        config_lib.apply_overrides(config, overrides or {})
+        configs[name] = config
+    return configs
+
+
+def world_motion(config: ml_collections.ConfigDict) -> dict[str, float]:
+    """How much the held-out objects move: GT speed (m/s) and the displacement between
+    keyframes in metres and in BEV cells of `config.model` (speed x keyframe gap)."""
+    speeds, gaps = [], []
+    previous_time: dict[int, float] = {}
+    for batch in evaluate_lib.eval_frames(config):
+        frame = {k: np.asarray(v)[0] for k, v in batch.items()}
+        valid = frame["gt_labels"] >= 0
+        speed = np.hypot(frame["gt_boxes"][valid, 7], frame["gt_boxes"][valid, 8])
+        speeds.append(speed[np.isfinite(speed)])
+        scene, time = int(frame["scene_id"]), float(frame["timestamp"])
+        if scene in previous_time:
+            gaps.append(time - previous_time[scene])
+        previous_time[scene] = time
+    speed = np.concatenate(speeds) if speeds else np.zeros(0)
+    gap = float(np.median(gaps)) if gaps else float("nan")
+    pc = config.model.pc_range
+    cell = (pc[3] - pc[0]) / config.model.bev_hw[1]
+    step_m = speed * gap
+    return {
+        "boxes": int(speed.size),
+        "mean_speed_mps": float(speed.mean()) if speed.size else float("nan"),
+        "fraction_above_0.5mps": float(np.mean(speed > 0.5)) if speed.size else float("nan"),
+        "keyframe_gap_s": gap,
+        "bev_cell_m": float(cell),
+        "median_step_m_moving": float(np.median(step_m[speed > 0.5])) if speed.size else 0.0,
+        "median_step_cells_moving": (
+            float(np.median(step_m[speed > 0.5]) / cell) if np.any(speed > 0.5) else 0.0
+        ),
+    }
+
+
+def run_seed(
+    preset: str, steps: int, seed: int, out: str, overrides: Mapping[str, Any] | None = None
+) -> list[dict[str, Any]]:
+    """Train both models of one seed (or reuse finished runs) and evaluate the variants."""
+    configs = variant_configs(preset, steps, seed, overrides)
+    rows = []
+    for name, config in configs.items():
+        workdir = os.path.join(out, f"seed_{seed}", name)
+        loop.train_and_evaluate(config, workdir)
+        variables, _ = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
+        controls = {"temporal": {}} if name == "static" else {
+            "temporal": {},
+            "temporal_history_zeroed": {"history": False},
+            "temporal_velocity_zeroed": {"zero_velocity": True},
+        }  # fmt: skip
+        for variant, control in controls.items():
+            frames = evaluate_lib.eval_frames(config)
+            metrics, _, _ = evaluate_lib.evaluate_detections(config, variables, frames, **control)
+            label = "static" if name == "static" else variant
+            rows.append({"seed": seed, "variant": label, **evaluate_lib.summary(metrics)})
+    return rows
+
+
+def summarise(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per variant the mean, min and max over seeds of each metric, and the two ratios
+    the temporal design must win: temporal mAVE / static mAVE and temporal mAVE / its
+    velocity-zeroed mAVE (per seed, then mean and spread)."""
+    out: dict[str, Any] = {}
+    for variant in VARIANTS:
+        rows = [r for r in runs if r["variant"] == variant]
+        if rows:
+            out[variant] = {
+                k: {
+                    "mean": float(np.mean([r[k] for r in rows])),
+                    "min": float(np.min([r[k] for r in rows])),
+                    "max": float(np.max([r[k] for r in rows])),
+                }
+                for k in constants.METRIC_KEYS
+            }
+    by_seed = {}
+    for r in runs:
+        by_seed.setdefault(r["seed"], {})[r["variant"]] = r
+    for ratio, (num, den) in {
+        "mAVE_temporal_over_static": ("temporal", "static"),
+        "mAVE_temporal_over_velocity_zeroed": ("temporal", "temporal_velocity_zeroed"),
+        "mAVE_temporal_over_history_zeroed": ("temporal", "temporal_history_zeroed"),
+    }.items():
+        values = [
+            v[num]["mAVE"] / v[den]["mAVE"] for v in by_seed.values() if num in v and den in v
+        ]
+        if values:
+            out[ratio] = {
+                "mean": float(np.mean(values)),
+                "min": float(np.min(values)),
+                "max": float(np.max(values)),
+                "per_seed": values,
+            }
+    return out
+
+
+def markdown(record: Mapping[str, Any]) -> str:
+    seeds, summary = record["seeds"], record["summary"]
+    lines = [
+        f"Temporal gain: {record['preset']} on the synthetic world, {record['steps']} steps per "
+        f"model, seeds {seeds}; held-out scenes; mean over seeds [min, max]",
+        "",
+        "| variant | " + " | ".join(constants.METRIC_KEYS) + " |",
+        "|---|" + "---|" * len(constants.METRIC_KEYS),
+    ]
+    for variant in VARIANTS:
+        if variant in summary:
+            cells = [
+                f"{m['mean']:.3f} [{m['min']:.3f}, {m['max']:.3f}]"
+                for m in (summary[variant][k] for k in constants.METRIC_KEYS)
+            ]
+            lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for ratio in (
+        "mAVE_temporal_over_static",
+        "mAVE_temporal_over_velocity_zeroed",
+        "mAVE_temporal_over_history_zeroed",
+    ):
+        if ratio in summary:
+            r = summary[ratio]
+            lines.append(f"- {ratio}: {r['mean']:.3f} [{r['min']:.3f}, {r['max']:.3f}]")
+    motion = record.get("world_motion")
+    if motion:
+        lines += [
+            "",
+            "World motion (held-out GT): " + ", ".join(f"{k} {v:.3g}" for k, v in motion.items()),
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def run(
+    seeds: Sequence[int],
+    steps: int,
+    out: str,
+    preset: str = "nano",
+    overrides: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Every seed, then DIR/results.json and results.md (rewritten after each seed,
+    atomically, so a partial file says which seeds it holds)."""
+    os.makedirs(out, exist_ok=True)
+    config = variant_configs(preset, steps, seeds[0], overrides)["temporal"]
+    record: dict[str, Any] = {
+        "preset": preset,
+        "config": json.loads(config.to_json()),
+        "steps": int(steps),
+        "seeds": [],
+        "runs": [],
+    }
+    for seed in seeds:
+        record["runs"] += run_seed(preset, steps, seed, out, overrides)
+        record["seeds"].append(int(seed))
+        if "world_motion" not in record:
+            record["world_motion"] = world_motion(config)
+        record["summary"] = summarise(record["runs"])
+        evaluate_lib.write_atomically(
+            os.path.join(out, "results.json"),
+            json.dumps(evaluate_lib.to_json(record, nan_as_null=True), indent=1),
+        )
+        evaluate_lib.write_atomically(os.path.join(out, "results.md"), markdown(record))
+    return record
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    if _OUT.value is None:
+        raise app.UsageError("--out is required")
+    loop.quiet_logs()
+    overrides = config_lib.parse_overrides(_SET.value)
+    record = run(list(range(_SEEDS.value)), _STEPS.value, _OUT.value, _PRESET.value, overrides)
+    print(markdown(record))
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,49 @@
+"""experiments/temporal_gain.py end to end on the smoke world (2 steps per model): the
+results file has the committed shape, and the controls behave as controls."""
+
+import json
+import os
+
+import pytest
+
+from experiments import temporal_gain
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("smoke_world"))
+    out = str(tmp_path_factory.mktemp("temporal_gain"))
+    record = temporal_gain.run([0], 2, out, preset="smoke", overrides={"data.root": root})
+    return out, record
+
+
+def test_results_file_has_every_variant_of_every_seed(result):
+    out, record = result
+    with open(os.path.join(out, "results.json")) as f:
+        stored = json.load(f)
+    assert stored["steps"] == 2 and stored["seeds"] == [0]
+    assert stored["config"]["model"]["temporal"] is True
+    variants = sorted(r["variant"] for r in stored["runs"])
+    assert variants == sorted(temporal_gain.VARIANTS)
+    for run in stored["runs"]:
+        assert {"seed", "variant", "NDS", "mAP", "mAVE"} <= set(run)
+    assert "mAVE_temporal_over_static" in stored["summary"]
+    assert stored["world_motion"]["boxes"] > 0
+    assert "| temporal_history_zeroed |" in open(os.path.join(out, "results.md")).read()
+
+
+def test_zeroed_velocities_change_only_the_velocity_error(result):
+    """Velocities take no part in matching: zeroing them keeps mAP and the other errors."""
+    _, record = result
+    runs = {r["variant"]: r for r in record["runs"]}
+    temporal, zeroed = runs["temporal"], runs["temporal_velocity_zeroed"]
+    for key in ("mAP", "mATE", "mASE", "mAOE", "mAAE"):
+        assert zeroed[key] == pytest.approx(temporal[key], abs=1e-12), key
+
+
+def test_static_model_is_built_without_history():
+    configs = temporal_gain.variant_configs("smoke", 3, seed=5)
+    assert configs["static"].model.temporal is False
+    assert configs["static"].train.clip_length == 1
+    assert configs["temporal"].model.temporal and configs["temporal"].train.clip_length == 2
+    assert configs["static"].seed == configs["temporal"].seed == 5
