@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -157,8 +158,6 @@ def load_config(path: str) -> ml_collections.ConfigDict:
 def _warn_if_model_differs(path: str, stored: Mapping[str, Any], config) -> None:
     """Same shapes but other switches (e.g. an official checkpoint run with the exact
     warp): allowed, since that may be the experiment, but said."""
-    import logging
-
     ours = json.loads(config.model.to_json())
     theirs = stored.get("model", {})
     differ = sorted(k for k in ours if k in theirs and ours[k] != theirs[k])
@@ -229,7 +228,13 @@ def _data_state_from_json(stored: Mapping[str, Any]) -> Any:
 class Checkpointer:
     """orbax `CheckpointManager`: asynchronous, atomic (written to a temporary directory
     and renamed when complete, so an interrupted save is never listed), keeping the last
-    `keep` steps. Each checkpoint holds the `TrainState` and the data iterator state."""
+    `keep` steps. Each checkpoint holds the `TrainState` and the data iterator state.
+
+    Once a save has completed, the SHA-256 of each of its files goes to
+    `DIRECTORY/bevjax_sha256/STEP.json`; `restore` checks them first, so a flipped byte
+    is a `CheckpointError` naming the file instead of silently changed weights (a step
+    saved by a run killed before its digests were written restores unchecked).
+    """
 
     directory: str
     keep: int = 3
@@ -248,6 +253,52 @@ class Checkpointer:
             cleanup_tmp_directories=True,
         )
         self.manager = ocp.CheckpointManager(self.directory, options=options)
+        self._unsealed: set[int] = set()
+
+    # -- digests of finished steps
+    def _digest_path(self, step: int) -> str:
+        return os.path.join(self.directory, "bevjax_sha256", f"{int(step)}.json")
+
+    def _seal_finished(self) -> None:
+        """Write the digests of the saves that have completed (process 0) and drop those
+        of steps orbax has since deleted."""
+        finished = set(self.all_steps())
+        if jax.process_index() == 0:
+            for step in sorted(self._unsealed & finished):
+                step_dir = os.path.join(self.directory, str(step))
+                if os.path.isdir(step_dir):
+                    path = self._digest_path(step)
+                    os.makedirs(os.path.dirname(path), exist_ok=True)
+                    tmp = f"{path}.tmp"
+                    with open(tmp, "w") as f:
+                        json.dump(_tree_digests(step_dir), f, indent=0, sort_keys=True)
+                    os.replace(tmp, path)
+            digests = os.path.join(self.directory, "bevjax_sha256")
+            if os.path.isdir(digests):
+                for name in os.listdir(digests):
+                    if name.endswith(".json") and int(name[: -len(".json")]) not in finished:
+                        os.remove(os.path.join(digests, name))
+        self._unsealed -= finished
+
+    def verify(self, step: int) -> bool:
+        """Check step `step` against its digests; False when it has none, a
+        CheckpointError naming the first file that differs or is missing."""
+        path = self._digest_path(step)
+        if not os.path.isfile(path):
+            return False
+        with open(path) as f:
+            expected = json.load(f)
+        step_dir = os.path.join(self.directory, str(step))
+        actual = _tree_digests(step_dir)
+        for name, digest in sorted(expected.items()):
+            if name not in actual:
+                raise CheckpointError(f"checkpoint {step_dir}: {name} is missing")
+            if actual[name] != digest:
+                raise CheckpointError(
+                    f"checkpoint {step_dir}: {name} is corrupt (its SHA-256 differs from the "
+                    f"one written when the step was saved, {path})"
+                )
+        return True
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -258,6 +309,8 @@ class Checkpointer:
     def save(self, step: int, state: Any, data_state: Any = None) -> bool:
         """Start saving `state` (one copy, not the pmap stack) at `step`."""
         ocp = self._ocp
+        self._seal_finished()
+        self._unsealed.add(int(step))
         return self.manager.save(
             step,
             args=ocp.args.Composite(
@@ -277,6 +330,10 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
+        if not self.verify(step):
+            logging.warning(
+                "checkpoint %s/%d has no digests: restored unchecked", self.directory, step
+            )
         restored = self.manager.restore(
             step,
             args=ocp.args.Composite(
@@ -288,10 +345,21 @@ class Checkpointer:
 
     def wait(self) -> None:
         self.manager.wait_until_finished()
+        self._seal_finished()
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
+        self.wait()
         self.manager.close()
+
+
+def _tree_digests(root: str) -> dict[str, str]:
+    """{path relative to root: SHA-256} of every file below `root`."""
+    digests = {}
+    for folder, _, files in os.walk(root):
+        for name in files:
+            path = os.path.join(folder, name)
+            digests[os.path.relpath(path, root)] = _sha256(path)
+    return digests
 
 
 def abstract_train_state(make_state: Callable[[], Any], sharding: jax.sharding.Sharding) -> Any:

@@ -214,43 +214,71 @@ def predict_mcap(
     /bevformer/detections at each keyframe's log time; with `copy_input` the input
     streams too, so an MCAP viewer shows the detections over the cameras.
 
+    The output is written to `OUTPUT.partial` and renamed when complete: a failure
+    leaves no partial file that looks like a result, and an output path that is the
+    input itself is refused before anything is opened for writing.
+
     Returns {'frames', 'boxes', 'seconds_per_frame'} (latency of predict after the
     first, compiling, frame).
     """
-    import time
+    import os
 
-    from bevjax.data import loader
     from bevjax.data.mcap_io import McapDetectionWriter, McapSource
 
+    if os.path.exists(output_path) and os.path.samefile(input_path, output_path):
+        raise ValueError(
+            f"predict_mcap: the output {output_path} is the input log: write the detections "
+            "to another file (the input would be overwritten)"
+        )
     bev_frame = "ego" if config.data.bev_frame == "ego" else "lidar"
     source = McapSource(input_path, bev_frame=bev_frame)
     if len(source) == 0:
         raise ValueError(f"{input_path}: no complete keyframes")
-    predict = make_predict_fn(config)
-    state = init_state(config, 1)
-    no_augmentation = {"scale": 1.0, "flip": False}
-    boxes_written, latencies = 0, []
-    with McapDetectionWriter(output_path, copy_from=input_path if copy_input else None) as writer:
-        for index in range(len(source)):
-            frame = loader.prepare_frame(source[index], config.data, no_augmentation)
-            inputs = model_inputs({k: np.asarray(frame[k])[None] for k in FRAME_KEYS})
-            start = time.perf_counter()
-            detections, state = predict(variables, state, inputs)
-            detections = jax.tree.map(lambda x: np.asarray(x)[0], detections)
-            latencies.append(time.perf_counter() - start)
-            keep = detections["valid"] & (detections["scores"] >= score_threshold)
-            writer.write(
-                int(frame["log_time_ns"]),
-                detections["boxes"],
-                detections["scores"],
-                detections["labels"],
-                np.asarray(frame["bev2global"], np.float64),
-                valid=keep,
+    partial = f"{output_path}.partial"
+    try:
+        with McapDetectionWriter(partial, copy_from=input_path if copy_input else None) as writer:
+            boxes_written, latencies = _predict_into(
+                writer, source, config, variables, score_threshold
             )
-            boxes_written += int(keep.sum())
+        os.replace(partial, output_path)
+    finally:
+        if os.path.exists(partial):
+            os.remove(partial)
     steady = latencies[1:] or latencies
     return {
         "frames": len(source),
         "boxes": boxes_written,
         "seconds_per_frame": float(np.mean(steady)),
     }
+
+
+def _predict_into(writer, source, config, variables, score_threshold) -> tuple[int, list]:
+    """Every keyframe of `source` through `predict` (the state carried); the detections
+    with at least `score_threshold` written to `writer`. Returns (boxes written,
+    latency of each frame in seconds)."""
+    import time
+
+    from bevjax.data import loader
+
+    predict = make_predict_fn(config)
+    state = init_state(config, 1)
+    no_augmentation = {"scale": 1.0, "flip": False}
+    boxes_written, latencies = 0, []
+    for index in range(len(source)):
+        frame = loader.prepare_frame(source[index], config.data, no_augmentation)
+        inputs = model_inputs({k: np.asarray(frame[k])[None] for k in FRAME_KEYS})
+        start = time.perf_counter()
+        detections, state = predict(variables, state, inputs)
+        detections = jax.tree.map(lambda x: np.asarray(x)[0], detections)
+        latencies.append(time.perf_counter() - start)
+        keep = detections["valid"] & (detections["scores"] >= score_threshold)
+        writer.write(
+            int(frame["log_time_ns"]),
+            detections["boxes"],
+            detections["scores"],
+            detections["labels"],
+            np.asarray(frame["bev2global"], np.float64),
+            valid=keep,
+        )
+        boxes_written += int(keep.sum())
+    return boxes_written, latencies

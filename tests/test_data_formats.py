@@ -206,6 +206,22 @@ def test_missing_token_names_table_and_referrer(dataset, tmp_path):
     )
 
 
+def test_a_cycle_in_the_sample_chain_is_an_error_not_a_hang(dataset, tmp_path):
+    """A `next` pointing back at an earlier sample of the scene used to loop forever."""
+    root = _copy(dataset, tmp_path)
+    table = os.path.join(root, VERSION, "sample.json")
+    rows = json.load(open(table))
+    scene_token = rows[0]["scene_token"]
+    chain = [r for r in rows if r["scene_token"] == scene_token]
+    first = next(r for r in chain if not r["prev"])
+    last = next(r for r in chain if not r["next"])
+    last["next"] = first["token"]
+    json.dump(rows, open(table, "w"))
+    with pytest.raises(DataFormatError, match="has a cycle") as err:
+        NuScenesSource(root, VERSION)
+    assert "sample.json" in str(err.value) and first["token"] in str(err.value)
+
+
 def test_truncated_mcap(tmp_path):
     config = synthetic.WorldConfig(image_scale=0.1, samples_per_scene=4)
     scene = synthetic.make_scene(2, 1, config)

@@ -240,6 +240,33 @@ def test_checkpoint_round_trip_and_exact_resume(config, setup, tmp_path):
     checkpointer.close()
 
 
+def test_a_corrupt_checkpoint_file_is_an_error_naming_it(config, setup, tmp_path):
+    """A flipped byte in a saved step used to restore silently changed weights; the
+    digests written after the save catch it (and the intact step still restores)."""
+    tx, make_state = setup
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"), keep=3, async_save=False)
+    state = make_state()
+    checkpointer.save(1, state, data_state={"i": 1})
+    checkpointer.save(2, state, data_state={"i": 2})
+    checkpointer.close()
+    step_dir = tmp_path / "ckpt" / "2"
+    victim = max((p for p in step_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    victim.write_bytes(bytes(data))
+
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"), keep=3)
+    abstract = checkpoint.abstract_train_state(
+        make_state, jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    )
+    with pytest.raises(checkpoint.CheckpointError, match="is corrupt") as err:
+        checkpointer.restore(abstract, step=2)
+    assert str(victim.relative_to(step_dir)) in str(err.value)
+    _, data_state = checkpointer.restore(abstract, step=1)
+    assert data_state == {"i": 1}
+    checkpointer.close()
+
+
 def test_incomplete_checkpoint_is_never_restored(config, setup, tmp_path):
     """A save killed half-way leaves orbax's temporary directory: it is not a step."""
     tx, make_state = setup

@@ -6,6 +6,7 @@ Every run here uses the `smoke` preset of experiments/configs/synthetic.py (a sh
 nano) so that the compiled step is shared (persistent compilation cache) by the runs.
 """
 
+import glob
 import json
 import os
 import signal
@@ -326,3 +327,27 @@ def test_init_from_starts_from_the_given_variables(data_root, uninterrupted, tmp
     bound = 1.5 * config.train.steps * config.train.learning_rate
     assert bound < 0.02 and max(jax.tree.leaves(moved)) < bound
     del uninterrupted  # requested only so that its run has compiled (and cached) the step
+
+
+def test_predict_mcap_writes_a_complete_log_and_never_overwrites_its_input(
+    data_root, uninterrupted, tmp_path
+):
+    """scripts/predict_mcap.py's work (`bevjax.predict.predict_mcap`) on the smoke
+    checkpoint: every keyframe is written, no partial file stays behind, and an output
+    path that is the input is refused with the input left byte for byte as it was."""
+    from bevjax import predict as predict_lib
+    from bevjax.data.mcap_io import McapSource
+
+    workdir, _ = uninterrupted
+    config = smoke_config(data_root)
+    variables, _ = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
+    log = sorted(glob.glob(os.path.join(data_root, "mcap", "*.mcap")))[0]
+    before = open(log, "rb").read()
+    with pytest.raises(ValueError, match="is the input log"):
+        predict_lib.predict_mcap(config, variables, log, log)
+    assert open(log, "rb").read() == before
+
+    out = str(tmp_path / "detections.mcap")
+    result = predict_lib.predict_mcap(config, variables, log, out, score_threshold=0.0)
+    assert result["frames"] == len(McapSource(log)) and result["boxes"] > 0
+    assert os.path.exists(out) and not os.path.exists(out + ".partial")

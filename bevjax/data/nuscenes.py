@@ -241,7 +241,14 @@ def _scene_samples(tables: _Tables, scene: dict) -> Iterator[tuple[str, dict]]:
     """(token, record) of the scene's samples, from `first_sample_token` along `next`."""
     token = scene["first_sample_token"]
     referrer = f"scene {scene['token']} ({scene['name']}) first_sample_token"
+    seen: set[str] = set()
     while token:
+        if token in seen:  # a cycle would walk forever
+            raise DataFormatError(
+                f"{tables.dir}/sample.json: the `next` chain of scene {scene['name']} returns "
+                f"to sample {token} ({referrer}): the chain has a cycle"
+            )
+        seen.add(token)
         sample = tables.get("sample", token, referrer=referrer)
         yield token, sample
         referrer = f"sample {token} next"
