@@ -310,16 +310,21 @@ def _relative_motion(prev: jax.Array, cur: jax.Array) -> poses.RelativeMotion:
 def scene_continues(
     state: BEVState, frame: dict[str, jax.Array], config: ml_collections.ConfigDict
 ) -> jax.Array:
-    """[B] bool: the state is valid and this frame continues its sequence (same scene,
-    |time gap| <= max_time_gap, translation <= max_pose_jump_m, rotation <=
-    max_pose_jump_deg)."""
+    """[B] bool: the state is valid and finite and this frame continues its sequence
+    (same scene, |time gap| <= max_time_gap, translation <= max_pose_jump_m, rotation <=
+    max_pose_jump_deg). A non-finite history (e.g. from a NaN input upstream) is no
+    history: it would otherwise spread to every later frame of the scene."""
     m = config.model
     angle = _relative_motion(state.bev2global, frame["bev2global"]).angle
     step = state.bev2global[:, :3, 3] - frame["bev2global"][:, :3, 3]
     distance = jnp.sqrt(jnp.sum(step * step, axis=-1))
     gap = jnp.abs(frame["timestamp"] - state.timestamp)
+    finite = jnp.all(jnp.isfinite(state.bev), axis=(1, 2)) & jnp.all(
+        jnp.isfinite(state.bev2global), axis=(1, 2)
+    )
     return (
         state.valid
+        & finite
         & (frame["scene_id"] == state.scene_id)
         & (gap <= m.max_time_gap)
         & (distance <= m.max_pose_jump_m)

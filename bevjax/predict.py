@@ -122,7 +122,33 @@ def validate_frame(frame: dict[str, Any], config: ml_collections.ConfigDict) -> 
         if not _dtype_kind_ok(key, dtype):
             want = {"images": "uint8", "scene_id": "an integer dtype"}.get(key, "a float dtype")
             raise ValueError(f"frame[{key!r}] must be {want}, got {dtype}")
+    _check_values(frame, batch)
     return {k: frame[k] for k in FRAME_KEYS}
+
+
+def _check_values(frame: dict[str, Any], batch: int) -> None:
+    """Values a model would run on without a word but whose result would be wrong: a
+    non-finite pose, CAN bus, timestamp or camera matrix (NaN in the history state would
+    blank every later frame of the scene), and a camera whose lidar2img cannot project
+    (zero intrinsics: its 3x3 block is singular). Concrete arrays only (under tracing the
+    values are unknown)."""
+    for key in ("lidar2img", "bev2global", "can_bus", "timestamp"):
+        try:
+            values = np.asarray(frame[key], np.float64).reshape(batch, -1)
+        except jax.errors.TracerArrayConversionError:
+            return
+        bad = np.flatnonzero(~np.all(np.isfinite(values), axis=1))
+        if bad.size:
+            raise ValueError(f"frame[{key!r}] has non-finite values in example(s) {bad.tolist()}")
+    lidar2img = np.asarray(frame["lidar2img"], np.float64)
+    scale = np.maximum(np.abs(lidar2img[..., :3, :3]).max(axis=(-2, -1)), 1e-30)
+    singular = np.abs(np.linalg.det(lidar2img[..., :3, :3] / scale[..., None, None])) < 1e-12
+    if singular.any():
+        example, camera = (int(i) for i in np.argwhere(singular)[0])
+        raise ValueError(
+            f"frame['lidar2img'][{example}, {camera}] cannot project (its 3x3 block is "
+            "singular: zero intrinsics?)"
+        )
 
 
 def validate_state(state: BEVState, config: ml_collections.ConfigDict, batch: int) -> None:

@@ -123,6 +123,28 @@ def test_predict_validates_before_tracing(mini_config, predict):
         predict(None, init_state(mini_config, 2), frame)
     with pytest.raises(ValueError, match="batched"):
         predict(None, state, {**frame, "images": frame["images"][0]})
+    for key in ("can_bus", "bev2global", "lidar2img", "timestamp"):
+        broken = np.array(frame[key], copy=True)
+        broken.reshape(-1)[0] = np.nan
+        with pytest.raises(ValueError, match=rf"frame\['{key}'\] has non-finite values"):
+            predict(None, state, {**frame, key: broken})
+    blind = np.array(frame["lidar2img"], copy=True)
+    blind[0, 4, :3, :3] = 0.0  # zero intrinsics of camera 4
+    with pytest.raises(ValueError, match=r"frame\['lidar2img'\]\[0, 4\] cannot project"):
+        predict(None, state, {**frame, "lidar2img": blind})
+
+
+def test_a_non_finite_history_is_no_history(mini_config, variables, predict):
+    """A state poisoned by NaN (say by an input upstream) must not spread: the frame runs
+    as at a scene start, exactly."""
+    clip = make_clip(np.random.default_rng(3), batch=1, frames=2)
+    _, state = predict(variables, init_state(mini_config, 1), frame_at(clip, 0))
+    poisoned = state.replace(bev=state.bev.at[0, 3, 1].set(jnp.nan))
+    fresh = state.replace(valid=jnp.zeros_like(state.valid))
+    from_poison, _ = predict(variables, poisoned, frame_at(clip, 1))
+    from_nothing, _ = predict(variables, fresh, frame_at(clip, 1))
+    assert np.all(np.isfinite(from_poison["boxes"]))
+    jax.tree.map(np.testing.assert_array_equal, from_poison, from_nothing)
 
 
 def test_predict_under_vmap_and_inside_scan(mini_config, variables, predict):
