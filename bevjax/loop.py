@@ -9,7 +9,8 @@ start) -> input -> model and optimiser state -> update loop (log, checkpoint, ev
 optimiser), `bevjax.checkpoint` (orbax checkpoints, model variables), `bevjax.evaluate`
 (evaluation over the held-out split).
 
-The workdir collects `metrics.jsonl` (one JSON object per logged step: step, loss, lr,
+The workdir collects `config.json` (the run's config: a restart under another config is
+refused, `check_run_config`), `metrics.jsonl` (one JSON object per logged step: step, loss, lr,
 clips_per_s, ...; evaluations as {"step", "eval": {...}}), TensorBoard events when
 tensorboardX is installed, `checkpoints/` (orbax; a restarted run resumes from the
 latest complete one, data order included), `eval_STEP.json` (metrics) and
@@ -149,6 +150,63 @@ def quiet_logs() -> None:
 
 
 # ------------------------------------------------------------------------ checkpoint
+RUN_CONFIG = "config.json"
+# Keys a run may change between restarts: how often it logs, saves and evaluates, and how
+# its input pipeline and devices are laid out (the numbers do not depend on them).
+RESTART_FREE_KEYS = (
+    "train.log_every",
+    "train.eval_every",
+    "train.checkpoint_every",
+    "train.keep_checkpoints",
+    "data.num_workers",
+    "data.worker_buffer_size",
+    "data.read_threads",
+    "data.prefetch_buffer_size",
+    "parallel.",
+)
+
+
+def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def check_run_config(config: ml_collections.ConfigDict, workdir: str) -> None:
+    """The run in `workdir` was made with `config` (its WORKDIR/config.json, written by
+    `record_run_config`), up to `RESTART_FREE_KEYS`: resuming or reusing it under another
+    config would report the old model under the new settings. A ValueError names the
+    keys that differ; a workdir without a record passes (nothing to compare)."""
+    path = os.path.join(workdir, RUN_CONFIG)
+    if not os.path.isfile(path):
+        return
+    with open(path) as f:
+        stored = _flat(json.load(f))
+    current = _flat(json.loads(config.to_json()))
+    differ = sorted(
+        key
+        for key in set(stored) | set(current)
+        if stored.get(key) != current.get(key) and not key.startswith(RESTART_FREE_KEYS)
+    )
+    if differ:
+        details = ", ".join(f"{k}={stored.get(k)!r} (now {current.get(k)!r})" for k in differ[:6])
+        raise ValueError(
+            f"{workdir} holds a run of another config: {details}"
+            f"{' ...' if len(differ) > 6 else ''}; use a new workdir (or delete this one)"
+        )
+
+
+def record_run_config(config: ml_collections.ConfigDict, workdir: str) -> None:
+    """WORKDIR/config.json: the full config of the run (process 0, atomically)."""
+    if jax.process_index() == 0:
+        text = json.dumps(json.loads(config.to_json()), indent=1, sort_keys=True)
+        evaluate_lib.write_atomically(os.path.join(workdir, RUN_CONFIG), text)
+
+
 def check_backbone_init(config: ml_collections.ConfigDict, init_from: str | None) -> None:
     """tiny / small / base need a pretrained backbone (the official configs start from
     torchvision's ImageNet ResNet-50 or an FCOS3D ResNet-101-DCN): refuse a random one
@@ -242,6 +300,8 @@ def train_and_evaluate(
     """
     config_lib.validate(config)
     os.makedirs(workdir, exist_ok=True)
+    check_run_config(config, workdir)
+    record_run_config(config, workdir)
     t = config.train
     mode = config.parallel.mode
 

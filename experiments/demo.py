@@ -17,7 +17,8 @@ r"""`make demo`: BEVFormer nano learns the synthetic world on a CPU, end to end.
    held-out frame: six cameras and the BEV, detections vs GT) and detections.mcap (the
    detections of a held-out scene over its camera streams).
 
-A rerun reuses the finished checkpoints (only the evaluations run again); --demo_fresh
+A rerun reuses the finished checkpoints (only the evaluations run again; a rerun with
+another --demo_steps is refused, as its runs hold another config); --demo_fresh
 starts over.
 """
 

@@ -63,6 +63,7 @@ def finished_eval(config: ml_collections.ConfigDict, rundir: str) -> dict[str, f
     path = os.path.join(rundir, f"eval_{int(config.train.steps)}.json")
     if not os.path.isfile(path):
         return None
+    loop.check_run_config(config, rundir)  # a finished row of another config is not reused
     with open(path) as f:
         return evaluate_lib.summary(json.load(f))
 

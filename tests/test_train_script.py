@@ -351,3 +351,17 @@ def test_predict_mcap_writes_a_complete_log_and_never_overwrites_its_input(
     result = predict_lib.predict_mcap(config, variables, log, out, score_threshold=0.0)
     assert result["frames"] == len(McapSource(log)) and result["boxes"] > 0
     assert os.path.exists(out) and not os.path.exists(out + ".partial")
+
+
+def test_a_run_is_not_resumed_under_another_config(data_root, uninterrupted):
+    """The workdir records its config: rerunning it with other steps (which also moves the
+    cosine schedule) would report the old model under the new number, and is refused
+    before anything is written; logging and layout keys may change."""
+    workdir, _ = uninterrupted
+    stored = open(os.path.join(workdir, "config.json")).read()
+    with pytest.raises(ValueError, match=r"train\.steps=6 \(now 4\)"):
+        loop.train_and_evaluate(smoke_config(data_root, steps=4), workdir)
+    assert open(os.path.join(workdir, "config.json")).read() == stored
+    relaxed = smoke_config(data_root)
+    relaxed.train.log_every, relaxed.data.num_workers = 3, 1
+    loop.check_run_config(relaxed, workdir)  # passes
