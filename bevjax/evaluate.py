@@ -221,12 +221,19 @@ def evaluate_result_file(
     """(detection metrics, extras) of a result file against a GT source."""
     results, _ = detection.load_results(results_path)
     gt, ego = load_gt(gt_path, version, split)
-    # The devkit scores every GT sample; a sample the detector skipped has no boxes.
+    # The devkit refuses a result file whose samples are not exactly the split's: a file
+    # that covers a few samples would otherwise score near 0 without a word.
     unknown = [t for t in results if t not in gt]
     if unknown:
         raise ValueError(f"{results_path}: sample {unknown[0]!r} is not in the GT ({gt_path})")
+    missing = [t for t in gt if t not in results]
+    if missing:
+        raise ValueError(
+            f"{results_path}: covers {len(results)} of the {len(gt)} GT samples ({gt_path}); "
+            f"e.g. no entry for {missing[0]!r} (a sample without detections needs an empty list)"
+        )
     # The file's sample order decides score ties, as in the devkit.
-    pred = dict(results) | {t: [] for t in gt if t not in results}
+    pred = dict(results)
     metrics = detection.evaluate(gt, pred, ego)
     extra = {}
     if with_visibility:
@@ -249,6 +256,19 @@ def to_json(value: Any, nan_as_null: bool = False) -> Any:
     if nan_as_null and isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def check_writable(directory: str) -> None:
+    """Create `directory` if needed and check that files can be written there (before a
+    long evaluation, not after it)."""
+    try:
+        os.makedirs(directory, exist_ok=True)
+        probe = os.path.join(directory, f".write-probe.{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as error:
+        raise OSError(f"{directory}: cannot write the reports there ({error})") from None
 
 
 def write_atomically(path: str, text: str) -> None:

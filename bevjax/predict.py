@@ -110,6 +110,8 @@ def validate_frame(frame: dict[str, Any], config: ml_collections.ConfigDict) -> 
             f"frame['images'] must be batched [B, N, H, W, 3] uint8, got shape {images_shape}"
         )
     batch = images_shape[0]
+    if batch == 0:
+        raise ValueError("frame['images'] holds a batch of 0 examples: predict needs at least 1")
     expected = _expected_shapes(config, batch)
     for key in FRAME_KEYS:
         shape = tuple(np.shape(frame[key]))

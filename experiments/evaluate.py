@@ -57,6 +57,8 @@ def main(argv):
     if bool(FLAGS.results) == bool(FLAGS.checkpoint):
         raise app.UsageError("give exactly one of --results or --checkpoint")
     split = FLAGS.split or None
+    if FLAGS.out_dir:  # before the evaluation: a read-only --out_dir fails at once
+        evaluate_lib.check_writable(FLAGS.out_dir)
     if FLAGS.checkpoint:
         if FLAGS.config is None:
             raise app.UsageError("--checkpoint needs --config FILE.py:PRESET (the model and data)")

@@ -1,6 +1,7 @@
 """BEV segmentation IoU, recall by visibility, extrinsics noise, Waymo-style IoU / AP."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -270,6 +271,24 @@ def test_gt_from_frames_and_result_file_evaluation(tmp_path):
         evaluate_lib.evaluate_result_file(
             str(tmp_path / "results.json"), str(tmp_path / "gt.json"), "", None, False
         )
+    # ... and so is a file that covers only some GT samples (the devkit refuses it too).
+    del results["stranger"], results["tok2"]
+    det.save_results(tmp_path / "results.json", results)
+    with pytest.raises(ValueError, match="covers 2 of the 3 GT samples.*'tok2'"):
+        evaluate_lib.evaluate_result_file(
+            str(tmp_path / "results.json"), str(tmp_path / "gt.json"), "", None, False
+        )
+    # A truncated GT file names itself.
+    text = (tmp_path / "gt.json").read_text()
+    (tmp_path / "gt.json").write_text(text[: len(text) // 2])
+    with pytest.raises(ValueError, match=r"gt\.json: not valid JSON"):
+        det.load_gt_json(tmp_path / "gt.json")
+    # A report directory that cannot be written is refused before any work (here one
+    # below a regular file, which fails for every user, root included).
+    with pytest.raises(OSError, match="cannot write the reports there"):
+        evaluate_lib.check_writable(str(tmp_path / "gt.json" / "reports"))
+    evaluate_lib.check_writable(str(tmp_path / "fine" / "reports"))
+    assert os.listdir(tmp_path / "fine" / "reports") == []  # the probe is gone
 
 
 def test_gt_from_a_nuscenes_root_matches_its_annotation_table(tmp_path):

@@ -123,6 +123,8 @@ def test_predict_validates_before_tracing(mini_config, predict):
         predict(None, init_state(mini_config, 2), frame)
     with pytest.raises(ValueError, match="batched"):
         predict(None, state, {**frame, "images": frame["images"][0]})
+    with pytest.raises(ValueError, match="batch of 0"):
+        predict(None, init_state(mini_config, 0), {k: v[:0] for k, v in frame.items()})
     for key in ("can_bus", "bev2global", "lidar2img", "timestamp"):
         broken = np.array(frame[key], copy=True)
         broken.reshape(-1)[0] = np.nan

@@ -1012,8 +1012,11 @@ def load_gt_json(
 ) -> tuple[dict[str, list[dict]], dict[str, list[float]] | None]:
     """A GT file in the result format (+ num_pts), optional top-level 'ego_translations'
     -> (gt, ego_translations or None). NaN velocities are written as null or NaN."""
-    with open(path) as f:
-        payload = json.load(f)
+    try:
+        with open(path) as f:
+            payload = json.load(f)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
     if not isinstance(payload, dict) or "results" not in payload:
         raise ValueError(f"{path}: no 'results' field in GT file")
     gt = payload["results"]
