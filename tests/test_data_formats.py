@@ -340,6 +340,26 @@ def _rewrite(src: str, dst: str, keep=lambda channel, message: True, edit=None) 
         writer.finish()
 
 
+def test_detection_writer_refuses_what_a_viewer_would_show_wrong(tmp_path):
+    """Label -1 (drawn as a traffic cone), a score of 1.5, NaN or empty boxes: refused,
+    naming the detection; a box masked out by `valid` is not checked."""
+    boxes = np.tile(np.array([[5.0, 1.0, 0.5, 2.0, 4.5, 1.6, 0.3, 1.0, 0.0]]), (3, 1))
+    scores, labels = np.array([0.9, 0.8, 0.7]), np.array([0, 1, 2])
+    cases = {
+        "a label outside": dict(labels=np.array([0, -1, 2])),
+        "a score outside": dict(scores=np.array([0.9, 1.5, 0.7])),
+        "a non-finite box": dict(boxes=np.where(np.arange(9) == 0, np.nan, boxes)),
+        "without positive size": dict(boxes=boxes * np.r_[1, 1, 1, 0, 1, 1, 1, 1, 1]),
+    }
+    for message, change in cases.items():
+        args = {"boxes": boxes, "scores": scores, "labels": labels, **change}
+        with mcap_io.McapDetectionWriter(str(tmp_path / "out.mcap")) as writer:
+            with pytest.raises(ValueError, match=message):
+                writer.write(0, args["boxes"], args["scores"], args["labels"], np.eye(4))
+    with mcap_io.McapDetectionWriter(str(tmp_path / "out.mcap")) as writer:
+        writer.write(0, boxes, scores, np.array([0, -1, 2]), np.eye(4), valid=[True, False, True])
+
+
 def test_missing_calibration_and_unknown_encoding_name_topic(dataset, tmp_path):
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 

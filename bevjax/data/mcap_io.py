@@ -899,6 +899,26 @@ class SceneMcapWriter:
         self.raw.close()
 
 
+def _check_detections(
+    boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, index: np.ndarray
+) -> None:
+    """What a viewer would show wrong without a word: a label outside the classes (-1
+    would index the last, traffic_cone), a score outside [0, 1], a non-finite or empty
+    box. `index` [K] names each box by its position in the caller's arrays."""
+    problems = (
+        ((labels < 0) | (labels >= len(CLASS_NAMES)), f"a label outside 0..{len(CLASS_NAMES) - 1}"),
+        (~((scores >= 0) & (scores <= 1)), "a score outside [0, 1]"),
+        (~np.all(np.isfinite(boxes[:, :7]), axis=1), "a non-finite box"),
+        (np.any(boxes[:, 3:6] <= 0, axis=1), "a box without positive size (w, l, h)"),
+    )
+    for bad, what in problems:
+        if np.any(bad):
+            k = int(index[np.flatnonzero(bad)[0]])
+            raise ValueError(
+                f"detection {k} has {what}: boxes[{k}]={boxes[np.flatnonzero(bad)[0]].tolist()}"
+            )
+
+
 class McapDetectionWriter:
     """Writes detections as foxglove.SceneUpdate on /bevformer/detections.
 
@@ -964,6 +984,7 @@ class McapDetectionWriter:
         labels = np.asarray(labels).reshape(-1)
         keep = np.ones(len(boxes), bool) if valid is None else np.asarray(valid, bool).reshape(-1)
         bev2global = np.asarray(bev2global, np.float64)
+        _check_detections(boxes[keep], scores[keep], labels[keep], np.flatnonzero(keep))
         entity = SceneEntity(timestamp=_to_stamp(log_time_ns), frame_id="map", id="detections")
         classes, score_text = [], []
         for k in np.nonzero(keep)[0]:
