@@ -88,9 +88,7 @@ def _dtype_kind_ok(key: str, dtype: np.dtype) -> bool:
         return dtype == np.uint8
     if key == "scene_id":
         return np.issubdtype(dtype, np.integer)
-    if key == "timestamp":
-        return np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)
-    return np.issubdtype(dtype, np.floating)
+    return np.issubdtype(dtype, np.floating)  # timestamp too: seconds, not integer ticks
 
 
 def validate_frame(frame: dict[str, Any], config: ml_collections.ConfigDict) -> dict[str, Any]:
@@ -128,12 +126,15 @@ def validate_frame(frame: dict[str, Any], config: ml_collections.ConfigDict) -> 
     return {k: frame[k] for k in FRAME_KEYS}
 
 
+MAX_TIMESTAMP_S = 1e6  # seconds since a stream's start that float32 still resolves
+
+
 def _check_values(frame: dict[str, Any], batch: int) -> None:
     """Values a model would run on without a word but whose result would be wrong: a
     non-finite pose, CAN bus, timestamp or camera matrix (NaN in the history state would
-    blank every later frame of the scene), and a camera whose lidar2img cannot project
-    (zero intrinsics: its 3x3 block is singular). Concrete arrays only (under tracing the
-    values are unknown)."""
+    blank every later frame of the scene), a timestamp or scene id that 32 bits cannot
+    hold, and a camera whose lidar2img cannot project (zero intrinsics: its 3x3 block is
+    singular). Concrete arrays only (under tracing the values are unknown)."""
     for key in ("lidar2img", "bev2global", "can_bus", "timestamp"):
         try:
             values = np.asarray(frame[key], np.float64).reshape(batch, -1)
@@ -142,6 +143,20 @@ def _check_values(frame: dict[str, Any], batch: int) -> None:
         bad = np.flatnonzero(~np.all(np.isfinite(values), axis=1))
         if bad.size:
             raise ValueError(f"frame[{key!r}] has non-finite values in example(s) {bad.tolist()}")
+    # The device keeps time and scene ids in 32 bits: float32 seconds resolve 1e6 s to
+    # 0.06 s (unix seconds to 128 s), and a scene id beyond int32 would wrap.
+    timestamp = np.asarray(frame["timestamp"], np.float64)
+    if np.any(np.abs(timestamp) > MAX_TIMESTAMP_S):
+        raise ValueError(
+            f"frame['timestamp'] = {float(np.max(np.abs(timestamp))):.6g} s: give seconds since "
+            f"the start of the stream (|t| <= {MAX_TIMESTAMP_S:g}), not absolute or unix time"
+        )
+    scene_id = np.asarray(frame["scene_id"])
+    info = np.iinfo(np.int32)
+    if np.any((scene_id < info.min) | (scene_id > info.max)):
+        raise ValueError(
+            f"frame['scene_id'] must fit in int32, got {scene_id.reshape(-1).tolist()}"
+        )
     lidar2img = np.asarray(frame["lidar2img"], np.float64)
     scale = np.maximum(np.abs(lidar2img[..., :3, :3]).max(axis=(-2, -1)), 1e-30)
     singular = np.abs(np.linalg.det(lidar2img[..., :3, :3] / scale[..., None, None])) < 1e-12

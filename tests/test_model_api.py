@@ -123,6 +123,12 @@ def test_predict_validates_before_tracing(mini_config, predict):
         predict(None, init_state(mini_config, 2), frame)
     with pytest.raises(ValueError, match="batched"):
         predict(None, state, {**frame, "images": frame["images"][0]})
+    with pytest.raises(ValueError, match=r"frame\['timestamp'\] must be a float"):
+        predict(None, state, {**frame, "timestamp": np.array([1_700_000_000_000_000])})
+    with pytest.raises(ValueError, match="seconds since the start of the stream"):
+        predict(None, state, {**frame, "timestamp": np.array([1.7e9])})
+    with pytest.raises(ValueError, match="must fit in int32"):
+        predict(None, state, {**frame, "scene_id": np.array([2**32], np.int64)})
     with pytest.raises(ValueError, match="batch of 0"):
         predict(None, init_state(mini_config, 0), {k: v[:0] for k, v in frame.items()})
     for key in ("can_bus", "bev2global", "lidar2img", "timestamp"):
