@@ -330,6 +330,7 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
+        self._check_params_fit(step, abstract_state)
         if not self.verify(step):
             logging.warning(
                 "checkpoint %s/%d has no digests: restored unchecked", self.directory, step
@@ -342,6 +343,22 @@ class Checkpointer:
             ),
         )
         return restored["state"], _data_state_from_json(restored["data"])
+
+    def _check_params_fit(self, step: int, abstract_state: Any) -> None:
+        """The stored parameters against the ones `abstract_state` expects, from the
+        checkpoint's metadata: a checkpoint of another model is a one-line CheckpointError
+        naming the first parameter that differs (orbax's own error is a pytree dump)."""
+        want = getattr(abstract_state, "params", None)
+        try:
+            stored = self._ocp.StandardCheckpointer().metadata(
+                os.path.join(self.directory, str(step), "state")
+            )
+        except Exception:  # noqa: BLE001 - no readable metadata: orbax's restore will say
+            return
+        tree = getattr(stored, "item_metadata", stored)
+        tree = getattr(tree, "tree", tree)
+        if want is not None and isinstance(tree, Mapping) and "params" in tree:
+            _check_fits(tree["params"], want, f"checkpoint {self.directory}/{step}")
 
     def wait(self) -> None:
         self.manager.wait_until_finished()

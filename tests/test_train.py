@@ -267,6 +267,27 @@ def test_a_corrupt_checkpoint_file_is_an_error_naming_it(config, setup, tmp_path
     checkpointer.close()
 
 
+def test_a_checkpoint_of_another_model_is_a_one_line_error(tmp_path):
+    """Restoring a run of another preset / width names the first parameter that differs,
+    instead of orbax's pytree dump."""
+    import mini
+
+    _, make_small = train.optimizer_and_state_fn(mini.mini_config(embed_dims=16, ffn_dims=32))
+    _, make_wide = train.optimizer_and_state_fn(mini.mini_config())
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"), async_save=False)
+    checkpointer.save(1, make_small())
+    checkpointer.close()
+    checkpointer = checkpoint.Checkpointer(str(tmp_path / "ckpt"))
+    abstract = checkpoint.abstract_train_state(
+        make_wide, jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    )
+    with pytest.raises(
+        checkpoint.CheckpointError, match=r"is \[100, 16\] in the checkpoint, \[100, 32\]"
+    ):
+        checkpointer.restore(abstract)
+    checkpointer.close()
+
+
 def test_incomplete_checkpoint_is_never_restored(config, setup, tmp_path):
     """A save killed half-way leaves orbax's temporary directory: it is not a step."""
     tx, make_state = setup
