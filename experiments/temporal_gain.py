@@ -16,7 +16,9 @@ scenes (the history carried frame to frame, as in `make demo`):
 A model that reads its history must lose mAVE and NDS when it is zeroed, and its mAVE
 must beat that of its own detections with the velocities zeroed (otherwise its velocity
 output carries no information). Also measured: how far the objects of the held-out
-scenes move between keyframes, in metres and in BEV cells of the model's grid.
+scenes move between keyframes, in metres and in BEV cells of the model's grid, and for
+each model the slope of its predicted velocity on the GT velocity of moving objects it
+found (`velocity_fit`: 1 follows the GT, 0 ignores it).
 
 Writes DIR/results.json ({"config", "steps", "seeds", "runs": [{"seed", "variant", NDS,
 mAP, mATE, ..., mAVE}], "summary", "world_motion"}) and DIR/results.md. Runs live in
@@ -39,6 +41,7 @@ from bevjax import checkpoint as checkpoint_lib
 from bevjax import config as config_lib
 from bevjax import constants, loop
 from bevjax import evaluate as evaluate_lib
+from bevjax import predict as predict_lib
 
 _SEEDS = flags.DEFINE_integer("seeds", 3, "Number of seeds (0, 1, ...).")
 _STEPS = flags.DEFINE_integer("steps", 1200, "Training steps of each model (the demo's).")
@@ -99,6 +102,38 @@ def world_motion(config: ml_collections.ConfigDict) -> dict[str, float]:
     }
 
 
+def velocity_fit(
+    config: ml_collections.ConfigDict, variables: Mapping[str, Any], max_distance: float = 2.0
+) -> dict[str, float]:
+    """Does the velocity output follow the GT at all? Each GT box of the held-out frames
+    is paired with the highest-scoring detection of its class whose centre lies within
+    `max_distance` m; over the pairs of moving GT (> 0.5 m/s), the least-squares slope of
+    predicted on GT velocity (both components pooled; 1 = follows, 0 = ignores) and R^2."""
+    predict = predict_lib.make_predict_fn(config)
+    state = predict_lib.init_state(config, 1)
+    gt_v, pred_v = [], []
+    for batch in evaluate_lib.eval_frames(config):
+        detections, state = predict(variables, state, predict_lib.model_inputs(batch))
+        det = {k: np.asarray(v)[0] for k, v in detections.items()}
+        frame = {k: np.asarray(v)[0] for k, v in batch.items()}
+        for box, label in zip(frame["gt_boxes"], frame["gt_labels"], strict=True):
+            if label < 0 or not np.all(np.isfinite(box[7:9])) or np.hypot(*box[7:9]) <= 0.5:
+                continue
+            near = det["valid"] & (det["labels"] == label)
+            near &= np.hypot(*(det["boxes"][:, :2] - box[:2]).T) < max_distance
+            if near.any():
+                best = np.flatnonzero(near)[np.argmax(det["scores"][near])]
+                gt_v.append(box[7:9])
+                pred_v.append(det["boxes"][best, 7:9])
+    if not gt_v:
+        return {"pairs": 0, "slope": float("nan"), "r2": float("nan")}
+    g, p = np.concatenate(gt_v), np.concatenate(pred_v)
+    slope = float(np.dot(g, p) / max(np.dot(g, g), 1e-12))
+    residual = p - slope * g
+    r2 = 1.0 - float(np.sum(residual**2) / max(np.sum((p - p.mean()) ** 2), 1e-12))
+    return {"pairs": len(gt_v), "slope": slope, "r2": r2}
+
+
 def run_seed(
     preset: str, steps: int, seed: int, out: str, overrides: Mapping[str, Any] | None = None
 ) -> list[dict[str, Any]]:
@@ -119,6 +154,8 @@ def run_seed(
             metrics, _, _ = evaluate_lib.evaluate_detections(config, variables, frames, **control)
             label = "static" if name == "static" else variant
             rows.append({"seed": seed, "variant": label, **evaluate_lib.summary(metrics)})
+        fit = velocity_fit(config, variables)
+        rows[-len(controls)].update({f"velocity_{k}": v for k, v in fit.items()})
     return rows
 
 
@@ -184,6 +221,14 @@ def markdown(record: Mapping[str, Any]) -> str:
         if ratio in summary:
             r = summary[ratio]
             lines.append(f"- {ratio}: {r['mean']:.3f} [{r['min']:.3f}, {r['max']:.3f}]")
+    fits = [r for r in record["runs"] if "velocity_slope" in r]
+    if fits:
+        lines += ["", "Velocity fit (predicted on GT velocity of matched moving objects):"]
+        for r in fits:
+            lines.append(
+                f"- seed {r['seed']} {r['variant']}: slope {r['velocity_slope']:.3f}, "
+                f"R^2 {r['velocity_r2']:.3f}, {r['velocity_pairs']} pairs"
+            )
     motion = record.get("world_motion")
     if motion:
         lines += [
