@@ -89,11 +89,12 @@ class MetricWriter:
             self.tensorboard.close()
 
 
-def _flatten(record: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def _flatten(tree: Mapping[str, Any], separator: str = "/", prefix: str = "") -> dict[str, Any]:
+    """Nested mappings -> {'a/b': leaf} (TensorBoard tags; '.' for config keys)."""
     out = {}
-    for key, value in record.items():
+    for key, value in tree.items():
         if isinstance(value, Mapping):
-            out.update(_flatten(value, f"{prefix}{key}/"))
+            out.update(_flatten(value, separator, f"{prefix}{key}{separator}"))
         else:
             out[f"{prefix}{key}"] = value
     return out
@@ -166,16 +167,6 @@ RESTART_FREE_KEYS = (
 )
 
 
-def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for key, value in tree.items():
-        if isinstance(value, Mapping):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def check_run_config(config: ml_collections.ConfigDict, workdir: str) -> None:
     """The run in `workdir` was made with `config` (its WORKDIR/config.json, written by
     `record_run_config`), up to `RESTART_FREE_KEYS`: resuming or reusing it under another
@@ -185,8 +176,8 @@ def check_run_config(config: ml_collections.ConfigDict, workdir: str) -> None:
     if not os.path.isfile(path):
         return
     with open(path) as f:
-        stored = _flat(json.load(f))
-    current = _flat(json.loads(config.to_json()))
+        stored = _flatten(json.load(f), ".")
+    current = _flatten(json.loads(config.to_json()), ".")
     differ = sorted(
         key
         for key in set(stored) | set(current)

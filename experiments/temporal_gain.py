@@ -43,11 +43,16 @@ from bevjax import constants, loop
 from bevjax import evaluate as evaluate_lib
 from bevjax import predict as predict_lib
 
-_SEEDS = flags.DEFINE_integer("seeds", 3, "Number of seeds (0, 1, ...).")
-_STEPS = flags.DEFINE_integer("steps", 1200, "Training steps of each model (the demo's).")
-_PRESET = flags.DEFINE_enum("preset", "nano", ("nano", "smoke"), "Synthetic preset.")
-_OUT = flags.DEFINE_string("out", None, "Output directory.")
-_SET = flags.DEFINE_multi_string("set", [], "KEY=VALUE config override for both models.")
+
+def _define_flags() -> None:
+    """Flags of the command line only (importing this module, as the tests do next to
+    other programs' flags, defines none)."""
+    flags.DEFINE_integer("seeds", 3, "Number of seeds (0, 1, ...).")
+    flags.DEFINE_integer("steps", 1200, "Training steps of each model (the demo's).")
+    flags.DEFINE_enum("preset", "nano", ("nano", "smoke"), "Synthetic preset.")
+    flags.DEFINE_string("out", None, "Output directory.")
+    flags.DEFINE_multi_string("set", [], "KEY=VALUE config override for both models.")
+
 
 VARIANTS = ("temporal", "temporal_history_zeroed", "temporal_velocity_zeroed", "static")
 
@@ -273,13 +278,15 @@ def run(
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-    if _OUT.value is None:
+    values = flags.FLAGS
+    if values.out is None:
         raise app.UsageError("--out is required")
     loop.quiet_logs()
-    overrides = config_lib.parse_overrides(_SET.value)
-    record = run(list(range(_SEEDS.value)), _STEPS.value, _OUT.value, _PRESET.value, overrides)
+    overrides = config_lib.parse_overrides(values.set)
+    record = run(list(range(values.seeds)), values.steps, values.out, values.preset, overrides)
     print(markdown(record))
 
 
 if __name__ == "__main__":
+    _define_flags()
     app.run(main)

@@ -28,16 +28,20 @@ def test_results_file_has_every_variant_of_every_seed(result):
     for run in stored["runs"]:
         assert {"seed", "variant", "NDS", "mAP", "mAVE"} <= set(run)
     assert "mAVE_temporal_over_static" in stored["summary"]
+    fitted = {r["variant"] for r in stored["runs"] if "velocity_pairs" in r}
+    assert fitted == {"temporal", "static"}  # one fit per trained model
     assert stored["world_motion"]["boxes"] > 0
     assert "| temporal_history_zeroed |" in open(os.path.join(out, "results.md")).read()
 
 
 def test_zeroed_velocities_change_only_the_velocity_error(result):
-    """Velocities take no part in matching: zeroing them keeps mAP and the other errors."""
+    """Velocities take no part in matching: zeroing them keeps mAP and the translation,
+    scale and orientation errors (the attribute error may move: moving / parked is read
+    from the predicted speed)."""
     _, record = result
     runs = {r["variant"]: r for r in record["runs"]}
     temporal, zeroed = runs["temporal"], runs["temporal_velocity_zeroed"]
-    for key in ("mAP", "mATE", "mASE", "mAOE", "mAAE"):
+    for key in ("mAP", "mATE", "mASE", "mAOE"):
         assert zeroed[key] == pytest.approx(temporal[key], abs=1e-12), key
 
 
