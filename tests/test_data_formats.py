@@ -4,9 +4,11 @@ import json
 import math
 import os
 import shutil
+import zlib
 
 import numpy as np
 import pytest
+from mcap_files import OPCODE_DATA_END, top_level_records, write_scene
 
 from bevjax.data import common, mcap_io, splits, synthetic
 from bevjax.data.common import DataFormatError
@@ -382,3 +384,63 @@ def test_missing_calibration_and_unknown_encoding_name_topic(dataset, tmp_path):
     with pytest.raises(McapFormatError, match="unknown image format 'h264'") as err:
         McapSource(video)
     assert err.value.topic == "/CAM_FRONT/image_rect_compressed" and err.value.log_time > 0
+
+
+# ------------------------------------------------------------------ MCAP writer
+def test_written_mcap_has_a_data_section_crc_and_messages_in_log_time_order(tmp_path):
+    """The Data End record's CRC (was 0) is zlib.crc32 of every byte before it (the
+    mcap library's convention: leading magic and header included); /tf (was out of
+    order: the ego poses at the camera times) and every other topic go in log-time order."""
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+
+    path = write_scene(str(tmp_path / "scene.mcap"), 3)
+    with open(path, "rb") as f:
+        data = f.read()
+    offset, opcode, _ = top_level_records(data)[-1]
+    assert opcode == OPCODE_DATA_END
+    stored = int.from_bytes(data[offset + 9 : offset + 13], "little")
+    assert stored != 0 and stored == zlib.crc32(data[:offset])
+    with open(path, "rb") as f:
+        assert sum(1 for _ in StreamReader(f, validate_crcs=True).records) > 0  # mcap agrees
+    with open(path, "rb") as f:
+        messages = list(make_reader(f).iter_messages(log_time_order=False))
+    tf_times = [m.log_time for _, c, m in messages if c.topic == mcap_io.TF_TOPIC]
+    assert len(tf_times) == 7 + 3 * 7 and np.all(np.diff(tf_times) >= 0)
+    assert np.all(np.diff([m.log_time for _, _, m in messages]) >= 0)
+    # So a damaged byte outside the chunks (a message index) is caught too.
+    index = next(o for o, opcode, _ in top_level_records(data) if opcode == 0x07)
+    damaged = bytearray(data)
+    damaged[index + 9] ^= 0x01
+    bad = str(tmp_path / "bad_index_record.mcap")
+    with open(bad, "wb") as f:
+        f.write(damaged)
+    with pytest.raises(McapFormatError, match="data section CRC mismatch"):
+        McapSource(bad)
+
+
+def test_detection_writer_keeps_the_inputs_metadata_and_attachments(tmp_path):
+    """predict_mcap copies the input log: its 'bevjax' metadata record (the keyframe
+    count the reader checks truncation against) and attachments were dropped."""
+    from mcap.reader import make_reader
+
+    source_path = write_scene(str(tmp_path / "in.mcap"), 2, attachment=b"calibration notes")
+    out = str(tmp_path / "out.mcap")
+    frame = McapSource(source_path)[1]
+    with mcap_io.McapDetectionWriter(out, copy_from=source_path) as writer:
+        boxes = frame["gt_boxes"][:2].astype(np.float64)
+        writer.write(
+            int(frame["log_time_ns"]),
+            boxes,
+            [0.9, 0.8],
+            frame["gt_labels"][:2],
+            frame["bev2global"],
+        )
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = [(a.name, a.media_type, a.data) for a in reader.iter_attachments()]
+    assert metadata["bevjax"]["keyframes"] == "2"
+    assert attachments == [("notes.txt", "text/plain", b"calibration notes")]
+    copied = McapSource(out)
+    assert len(copied) == 2 and copied.sample_tokens == McapSource(source_path).sample_tokens

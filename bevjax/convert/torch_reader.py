@@ -108,8 +108,19 @@ _STORAGE_DTYPES: dict[str, str] = {
 # Reading a stored entry into memory (mmap=False, or compressed) goes in chunks this big.
 _READ_CHUNK_BYTES = 1 << 24
 
-# What zipfile raises for a bad CRC, a broken compressed stream or a cut-off entry.
-_ZIP_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError)
+# What zipfile raises for a bad CRC, a broken compressed stream or a cut-off entry, and
+# for damaged headers: an unknown version, compression method or encryption flag
+# (NotImplementedError, RuntimeError), an offset before the start of the file (OSError
+# from the seek), a name flagged UTF-8 that is not.
+_ZIP_READ_ERRORS = (
+    zipfile.BadZipFile,
+    zlib.error,
+    EOFError,
+    NotImplementedError,
+    RuntimeError,
+    OSError,
+    UnicodeDecodeError,
+)
 
 
 # ---------------------------------------------------------------------------------------
@@ -625,7 +636,7 @@ def load_torch_pickle(path: str | os.PathLike, *, mmap: bool = True) -> Any:
         file.seek(0)
         try:
             zip_file = zipfile.ZipFile(file)
-        except zipfile.BadZipFile as err:
+        except _ZIP_READ_ERRORS as err:
             raise CheckpointFormatError(f"cannot read {path!r}: broken zip ({err})") from err
         with zip_file:
             unpickler = _CheckpointUnpickler(_TorchArchive(path, zip_file, file, use_mmap=mmap))

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
+import threading
 
 import cv2
 import numpy as np
@@ -116,22 +118,92 @@ def read_json(path: str, expected_type: type, what: str):
 
 
 # ------------------------------------------------------------------ images
+# The libjpeg warnings (jerror.h JWRN_*) that mean the compressed data is damaged: opencv's
+# libjpeg prints them to stderr and decodes on, filling what it lost with grey or garbled
+# blocks, and cv2.imdecode still returns an image.
+CORRUPT_JPEG_WARNINGS = (
+    "Corrupt JPEG data",
+    "Premature end of JPEG file",
+    "Invalid SOS parameters",
+    "Inconsistent progression sequence",
+)
+
+
+class _StderrCapture:
+    """What native code writes to stderr (file descriptor 2) during a call.
+
+    opencv exposes no decoder warnings, so `decode_jpeg` reads libjpeg's from fd 2. One
+    capture at a time per process (fd 2 is the process's); what else is written meanwhile
+    (another thread's logging) is passed on to stderr afterwards. A forked child gets its
+    own lock and file.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._fd: int | None = None  # a temporary file, made on first use
+
+    def forked(self) -> None:
+        """In a forked child: the parent's file offset is shared, so a file of its own."""
+        if self._fd is not None:
+            os.close(self._fd)
+        self._lock, self._fd = threading.Lock(), None
+
+    def run(self, fn, *args):
+        """(fn(*args), the lines written to fd 2 meanwhile)."""
+        with self._lock:
+            try:
+                if self._fd is None:
+                    with tempfile.TemporaryFile(buffering=0) as f:
+                        self._fd = os.dup(f.fileno())
+                saved = os.dup(2)
+            except OSError:  # no stderr or no temporary file: nothing to capture
+                return fn(*args), []
+            os.lseek(self._fd, 0, os.SEEK_SET)
+            os.ftruncate(self._fd, 0)
+            os.dup2(self._fd, 2)
+            try:
+                result = fn(*args)
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+            size = os.lseek(self._fd, 0, os.SEEK_CUR)
+            os.lseek(self._fd, 0, os.SEEK_SET)
+            text = os.read(self._fd, size) if size else b""
+        return result, text.decode(errors="replace").splitlines()
+
+
+_STDERR = _StderrCapture()
+if hasattr(os, "register_at_fork"):  # POSIX
+    os.register_at_fork(after_in_child=_STDERR.forked)
+
+
 def decode_jpeg(
     data: bytes, *, name: str, expected_hw: tuple[int, int] | None = None
 ) -> np.ndarray:
     """JPEG/PNG bytes -> `[H, W, 3] uint8` RGB; `DataFormatError` naming `name` if corrupt.
 
-    libjpeg decodes a truncated JPEG silently (grey bottom rows), so the end-of-image
-    marker is checked explicitly.
+    libjpeg decodes a damaged JPEG without failing (grey or garbled blocks): a truncated
+    file is caught by its missing end-of-image marker, damaged compressed data by the
+    decoder's corrupt-data warning (`CORRUPT_JPEG_WARNINGS`). A bit flip that the
+    Huffman decoder happens to survive changes a few pixels undetected (only a checksum,
+    as MCAP's chunk CRC, catches that).
     """
     if len(data) < 4:
         raise DataFormatError(f"{name}: image data is empty or truncated ({len(data)} bytes)")
     is_jpeg = data[:2] == b"\xff\xd8"
     if is_jpeg and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
         raise DataFormatError(f"{name}: corrupt JPEG (no end-of-image marker; truncated file?)")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    image, messages = _STDERR.run(cv2.imdecode, np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    corrupt = [m for m in messages if m.startswith(CORRUPT_JPEG_WARNINGS)]
+    others = [m for m in messages if m not in corrupt]
+    if others:
+        os.write(2, "".join(f"{m}\n" for m in others).encode())
     if image is None:
         raise DataFormatError(f"{name}: cannot decode image ({len(data)} bytes)")
+    if corrupt:
+        raise DataFormatError(
+            f"{name}: corrupt JPEG data, the decoder reports {corrupt[0].strip()!r}"
+        )
     if expected_hw is not None and tuple(image.shape[:2]) != tuple(expected_hw):
         raise DataFormatError(
             f"{name}: image is {image.shape[0]}x{image.shape[1]}, calibration says "

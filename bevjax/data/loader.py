@@ -74,10 +74,14 @@ def prepare_frame(
     """Resize -> random scale -> crop/pad to `data.image_hw` -> flip -> photometric.
 
     `data.resize_hw` (H, W) is the size every camera is resized to (None: keep);
-    `data.image_hw` the padded output size (None: pad to a multiple of 32).
+    `data.image_hw` the padded output size (None: pad to a multiple of 32). Cameras
+    larger than `image_hw` after the resize raise: cropping would cut off the image's
+    bottom and right. Only the random scale (an augmentation) crops.
     """
     if data.get("resize_hw"):
         frame = T.resize(frame, tuple(data.resize_hw))
+    if data.get("image_hw"):
+        _check_fits(frame, tuple(data.image_hw), resized=bool(data.get("resize_hw")))
     if settings["scale"] != 1.0:
         frame = T.rescale(frame, settings["scale"])
     if data.get("image_hw"):
@@ -95,6 +99,22 @@ def prepare_frame(
     if photometric and rng is not None:
         frame = T.photometric_distortion(frame, rng)
     return frame
+
+
+def _check_fits(frame: dict, image_hw: tuple[int, int], *, resized: bool) -> None:
+    """Raise unless the frame's cameras `[N, H, W, 3]` fit in `image_hw` (padding only)."""
+    h, w = frame["images"].shape[1:3]
+    if h <= image_hw[0] and w <= image_hw[1]:
+        return
+    where = f"frame {frame.get('sample_token', '(no sample_token)')}"
+    if "log_time_ns" in frame:
+        where += f" (log time {int(frame['log_time_ns'])} ns)"
+    size = f"{h}x{w}" + (" after config.data.resize_hw" if resized else "")
+    raise ValueError(
+        f"{where}: the camera images are {size}, larger than config.data.image_hw="
+        f"{tuple(image_hw)}, so padding to it would crop them: set config.data.resize_hw "
+        "to a size within image_hw"
+    )
 
 
 def filter_and_pad_gt(

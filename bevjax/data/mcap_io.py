@@ -24,22 +24,40 @@ at that time).
 Cameras with distortion are rectified to their K in `[i]` (maps precomputed once with
 `geometry.project_camera` in the main process).
 
+Reading goes through the data section record by record (`_DataSection`), checking the
+chunk CRCs, the data-section CRC and the chunk index against what it finds; the summary
+(itself CRC-checked; a damaged one is ignored with a warning) is needed only to go on
+after a damaged record length. Images are read again from their chunk in `[i]`.
+
 Errors: truncated or corrupt files, missing calibration, unknown encodings raise
-`McapFormatError` naming the file, the topic and the log time. With
-`allow_truncated=True` the intact keyframes before a truncation are kept and
-`frames_lost` says how many were lost (exact when the file carries the 'bevjax'
-metadata record with the keyframe count, else the incomplete keyframes seen).
+`McapFormatError` naming the file, the topic and the log time (and the byte offset of
+the damage). With `allow_truncated=True` only the damaged parts are skipped (a chunk
+that fails its CRC, an unreadable record; a truncation ends the file), with a warning:
+the keyframes that needed them (an image, an ego pose, a neighbouring annotation's
+velocity: `_depends_on_gap`, `_box_velocities`) are dropped or get NaN velocities,
+every other keyframe is read as in the intact file, and `frames_lost` says how many
+were lost (exact when the file carries the 'bevjax' metadata record with the keyframe
+count, else the incomplete and dropped keyframes seen).
+
+Writing (`SceneMcapWriter`, `McapDetectionWriter`): zstd chunks, messages in log-time
+order, the data-section CRC written; a copied input keeps its metadata and attachments.
 """
 
 from __future__ import annotations
 
+import bisect
 import glob
+import io
+import logging
 import math
 import os
 import re
-from collections.abc import Sequence
+import struct
+import zlib
+from collections.abc import Iterator, Sequence
 
 import numpy as np
+import zstandard
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -53,6 +71,19 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    McapRecord,
+    Message,
+    Metadata,
+    Schema,
+)
+from mcap.stream_reader import breakup_chunk
 
 from bevjax import poses
 from bevjax.data.common import (
@@ -62,6 +93,7 @@ from bevjax.data.common import (
     CLASS_NAMES,
     DETECTION_TO_CATEGORY,
     LIDAR_NAME,
+    MAX_VELOCITY_TIME_DIFF,
     DataFormatError,
     can_bus_in_layout,
     check_can_bus_layout,
@@ -183,32 +215,358 @@ def _camera_name(raw: str) -> str:
 
 
 # ------------------------------------------------------------------ reading
-def _has_chunk_index(path: str) -> bool:
-    """Whether the file has a summary with chunk indexes (so messages can be read by time)."""
-    from mcap.reader import SeekingReader
+MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, content length
+_FOOTER_TAIL = _RECORD_HEADER.size + 20 + len(MAGIC)  # the Footer record and the magic
+_MAX_CHUNK_BYTES = 2**32  # mcap's own limit on a record's size
+# Records whose loss loses no message (a lost Schema or Channel loses the messages on it,
+# counted one by one).
+_RECORDS_WITHOUT_MESSAGES = (
+    Opcode.HEADER,
+    Opcode.SCHEMA,
+    Opcode.CHANNEL,
+    Opcode.MESSAGE_INDEX,
+    Opcode.ATTACHMENT,
+    Opcode.METADATA,
+)
 
+
+def _record_name(opcode: int) -> str:
     try:
-        with open(path, "rb") as f:
-            summary = SeekingReader(f).get_summary()
-        return summary is not None and len(summary.chunk_indexes) > 0
-    except Exception:  # truncated or corrupt: no usable summary
-        return False
+        return f"{Opcode(opcode).name.lower()} record"
+    except ValueError:
+        return f"record of unknown opcode {opcode:#04x}"
+
+
+def _records_of(opcode: int, body: bytes) -> list[McapRecord]:
+    """The records a top-level record holds: a chunk's records (CRC checked), else the
+    record itself; [] for records the reader does not use (indexes, unknown opcodes).
+    Raises (mcap, zstd, lz4, struct or utf-8 errors) on a damaged record."""
+    stream = ReadDataStream(io.BytesIO(body))
+    if opcode == Opcode.CHUNK:
+        chunk = Chunk.read(stream)
+        declared = chunk.uncompressed_size
+        if chunk.compression == "zstd":
+            # A damaged size must not make the decompressor allocate it.
+            framed = zstandard.frame_content_size(chunk.data)
+            if framed not in (-1, declared):
+                raise ValueError(f"chunk says {declared} bytes uncompressed, zstd {framed}")
+        if declared > _MAX_CHUNK_BYTES:
+            raise ValueError(f"chunk says {declared} bytes uncompressed")
+        return breakup_chunk(chunk, validate_crc=True)
+    if opcode == Opcode.MESSAGE:
+        return [Message.read(stream, len(body))]
+    if opcode == Opcode.ATTACHMENT:
+        stored = struct.unpack_from("<I", body, len(body) - 4)[0]
+        if stored and zlib.crc32(body[:-4]) != stored:
+            raise ValueError("attachment CRC mismatch")
+        return [Attachment.read(stream)]
+    parse = {
+        Opcode.SCHEMA: Schema.read,
+        Opcode.CHANNEL: Channel.read,
+        Opcode.METADATA: Metadata.read,
+    }.get(opcode)
+    return [] if parse is None else [parse(stream)]
+
+
+def _read_tail(f, size: int) -> bytes | None:
+    """The Footer record and the trailing magic, None where the file does not end with
+    them (a truncated file)."""
+    if size < len(MAGIC) + _FOOTER_TAIL:
+        return None
+    f.seek(size - _FOOTER_TAIL)
+    tail = f.read(_FOOTER_TAIL)
+    opcode, length = _RECORD_HEADER.unpack_from(tail)
+    if tail[-len(MAGIC) :] != MAGIC or opcode != Opcode.FOOTER or length != 20:
+        return None
+    return tail
+
+
+class _Summary:
+    """What the reader takes from an intact summary section: where it starts (where the
+    data section ends), the chunks (offset and log-time range: to go on after a record
+    whose length is damaged, and to check each was read), and the schemas and channels
+    (for messages whose channel record was in a skipped chunk)."""
+
+    def __init__(self, start: int, chunks: list[tuple[int, int, int]], schemas, channels):
+        self.start = start
+        self.chunks = sorted(chunks)
+        self.chunk_offsets = [offset for offset, _, _ in self.chunks]
+        self.schemas, self.channels = schemas, channels
+
+    def next_chunk(self, offset: int) -> int | None:
+        """The offset of the first chunk after `offset` (None: there is none)."""
+        i = bisect.bisect_right(self.chunk_offsets, offset)
+        return self.chunk_offsets[i] if i < len(self.chunk_offsets) else None
+
+    @classmethod
+    def read(cls, f, tail: bytes, size: int, path: str) -> _Summary | None:
+        """The summary of the file ending with `tail` (`_read_tail`); None without one,
+        or when it is damaged (logged: reading needs only the data section)."""
+        if struct.unpack_from("<Q", tail, _RECORD_HEADER.size)[0] == 0:
+            return None
+        try:
+            return cls._load(f, tail, size - _FOOTER_TAIL)
+        except Exception as e:  # a CRC mismatch; mcap, struct or utf-8 errors
+            logging.warning(
+                "%s: the summary section (chunk index) is corrupt (%s: %s); reading the "
+                "data section without it",
+                path,
+                type(e).__name__,
+                e,
+            )
+            return None
+
+    @classmethod
+    def _load(cls, f, tail: bytes, footer_offset: int) -> _Summary:
+        start, _, stored_crc = struct.unpack_from("<QQI", tail, _RECORD_HEADER.size)
+        if not len(MAGIC) <= start <= footer_offset:
+            raise ValueError(f"the footer's summary_start {start} lies outside the file")
+        f.seek(start)
+        data = f.read(footer_offset - start)
+        # The CRC runs from the summary's start through the footer's summary_offset_start.
+        crc = zlib.crc32(tail[: _RECORD_HEADER.size + 16], zlib.crc32(data))
+        if stored_crc and crc != stored_crc:
+            raise ValueError(f"summary CRC mismatch: stored {stored_crc}, computed {crc}")
+        chunks, schemas, channels = [], {}, {}
+        pos = 0
+        while pos < len(data):
+            opcode, length = _RECORD_HEADER.unpack_from(data, pos)
+            body = data[pos + _RECORD_HEADER.size : pos + _RECORD_HEADER.size + length]
+            if len(body) != length:
+                raise ValueError(f"the record at byte {start + pos} runs past the summary")
+            stream = ReadDataStream(io.BytesIO(body))
+            if opcode == Opcode.CHUNK_INDEX:
+                index = ChunkIndex.read(stream)
+                chunks.append(
+                    (index.chunk_start_offset, index.message_start_time, index.message_end_time)
+                )
+            elif opcode == Opcode.SCHEMA:
+                schema = Schema.read(stream)
+                schemas[schema.id] = schema
+            elif opcode == Opcode.CHANNEL:
+                channel = Channel.read(stream)
+                channels[channel.id] = channel
+            pos += _RECORD_HEADER.size + length
+        return cls(start, chunks, schemas, channels)
+
+
+class _DataSection:
+    """The records of an MCAP file's data section, in file order, chunks opened.
+
+    Iterating yields `(position, record)` for every Message, Metadata and Attachment
+    record; position = (file offset of the top-level record, index among the chunk's
+    records; 0 outside a chunk), what `_read_messages` reads a message again from.
+    `schemas` / `channels` (by id) hold those seen so far; a message is yielded only once
+    its channel is known.
+
+    The framing is read record by record (so one damaged record never garbles the rest)
+    and checked: chunk CRCs, the data-section CRC, a Data End or Footer record only where
+    the data section ends, every chunk of the chunk index read. A damaged record, a
+    message on an unknown channel or a file that ends before the Data End record raise
+    McapFormatError naming the file, the byte offset and the last message read (topic,
+    log time). With `allow_truncated` the damaged record is skipped instead, described
+    in `damage` with the log times around it in `gaps`, and reading goes on: with the
+    next record, or, after a record whose length is damaged, with the next chunk the
+    summary's chunk index lists; a truncated file ends.
+    """
+
+    def __init__(self, f, path: str, allow_truncated: bool):
+        self.f, self.path, self.allow_truncated = f, path, allow_truncated
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.damage: list[str] = []
+        # (start, end) log times (ns) around each skipped part: the last message before
+        # it and the first after; `open_gap` is the start of one no message has followed.
+        self.gaps: list[tuple[float, float]] = []
+        self.open_gap: float | None = None
+        self.skipped_messages = 0  # whose channel or schema was in a skipped record
+        self.last_topic: str | None = None
+        self.last_time: int | None = None
+
+    def _damaged(self, offset: int, what: str, *, messages_lost: bool = True) -> None:
+        """Raise, or (allow_truncated) note the damage, and a gap in log time when
+        messages may have been lost with it (a chunk, a message, unreadable framing)."""
+        if not self.allow_truncated:
+            where = "after this message" if self.last_topic else "before the first message"
+            raise McapFormatError(
+                self.path,
+                self.last_topic,
+                self.last_time,
+                f"truncated or corrupt at byte {offset}, {where}: {what}",
+            )
+        self.damage.append(f"byte {offset}: {what}")
+        if messages_lost and self.open_gap is None:
+            self.open_gap = -math.inf if self.last_time is None else self.last_time
+
+    def __iter__(self) -> Iterator[tuple[tuple[int, int], McapRecord]]:
+        f = self.f
+        size = os.fstat(f.fileno()).st_size
+        f.seek(0)
+        magic = f.read(len(MAGIC))
+        if magic != MAGIC:
+            raise McapFormatError(
+                self.path, None, None, f"not an MCAP file (it starts with {magic!r})"
+            )
+        tail = _read_tail(f, size)
+        summary = None if tail is None else _Summary.read(f, tail, size, self.path)
+        # Where the data section ends, when the file says so reliably.
+        data_end = summary.start if summary else None
+        if tail is not None and struct.unpack_from("<Q", tail, _RECORD_HEADER.size)[0] == 0:
+            data_end = size - _FOOTER_TAIL
+        crc: int | None = zlib.crc32(magic)  # None once bytes were skipped
+        chunks_read: set[int] = set()
+        offset = len(MAGIC)
+        while True:
+            f.seek(offset)
+            header = f.read(_RECORD_HEADER.size)
+            if len(header) < _RECORD_HEADER.size:
+                self._damaged(offset, "the file ends before the data section does")
+                return
+            opcode, length = _RECORD_HEADER.unpack(header)
+            end = offset + _RECORD_HEADER.size + length
+            if end > size:
+                resume = summary.next_chunk(offset) if summary else None
+                self._damaged(
+                    offset,
+                    f"a record (opcode {opcode:#04x}) of {length} bytes runs past the end "
+                    f"of the file ({size} bytes)"
+                    + ("" if resume is None else f"; going on at the chunk at byte {resume}"),
+                )
+                if resume is None:
+                    return
+                chunks_read.update(o for o in summary.chunk_offsets if offset <= o < resume)
+                offset, crc = resume, None
+                continue
+            body = f.read(length)
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+                expected_end = data_end if opcode == Opcode.DATA_END else size - len(MAGIC)
+                if expected_end is None or end == expected_end:
+                    if opcode == Opcode.DATA_END and len(body) >= 4:
+                        self._check_chunks(summary, chunks_read)
+                        self._check_crc(offset, struct.unpack_from("<I", body)[0], crc)
+                    return
+                # A damaged opcode (a chunk's 0x06 with one bit flipped is a footer's 0x02).
+                self._damaged(
+                    offset,
+                    f"a {_record_name(opcode)} in the middle of the data section (it ends at "
+                    f"byte {end}, the data section at byte {expected_end})",
+                )
+                offset = end
+                continue
+            if crc is not None:
+                crc = zlib.crc32(body, zlib.crc32(header, crc))
+            if opcode == Opcode.CHUNK:
+                chunks_read.add(offset)
+            try:
+                records = _records_of(opcode, body)
+            except Exception as e:  # mcap, zstd, lz4, struct or utf-8 errors
+                self._damaged(
+                    offset,
+                    f"corrupt {_record_name(opcode)}: {type(e).__name__}: {e}",
+                    messages_lost=opcode not in _RECORDS_WITHOUT_MESSAGES,
+                )
+                records = []
+            for index, record in enumerate(records):
+                if isinstance(record, Schema):
+                    self.schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    self.channels[record.id] = record
+                elif not isinstance(record, Message) or self._known_channel(record, summary):
+                    yield (offset, index), record
+            offset = end
+
+    def _check_chunks(self, summary: _Summary | None, chunks_read: set[int]) -> None:
+        """Every chunk the chunk index lists was read (or skipped as damaged): a chunk
+        whose opcode is damaged reads as a record of unknown type, which is skipped."""
+        if summary is None:
+            return
+        for offset, start, end in summary.chunks:
+            if offset not in chunks_read:
+                self._damaged(
+                    offset,
+                    "the chunk index lists a chunk here that the data section does not hold",
+                    messages_lost=False,
+                )
+                self.gaps.append((start, end))
+
+    def _known_channel(self, message: Message, summary: _Summary | None) -> bool:
+        """Whether `message`'s channel and schema are known (from the summary where the
+        data section has not given them): if not, a skipped message after damage, an
+        error naming the channel before."""
+        channel = self.channels.get(message.channel_id)
+        if channel is None and summary is not None:
+            channel = summary.channels.get(message.channel_id)
+        schema_id = 0 if channel is None else channel.schema_id
+        if schema_id and schema_id not in self.schemas and summary is not None:
+            if schema_id in summary.schemas:
+                self.schemas[schema_id] = summary.schemas[schema_id]
+        if channel is not None:
+            self.channels[channel.id] = channel
+        if channel is None or (schema_id and schema_id not in self.schemas):
+            if self.damage:  # defined in a skipped record
+                self.skipped_messages += 1
+                self.gaps.append((message.log_time, message.log_time))
+                return False
+            if channel is None:
+                raise McapFormatError(
+                    self.path,
+                    None,
+                    message.log_time,
+                    f"message on unknown channel {message.channel_id}",
+                )
+        self.last_topic, self.last_time = channel.topic, message.log_time
+        if self.open_gap is not None:  # files need not be in log-time order
+            start, self.open_gap = self.open_gap, None
+            self.gaps.append((min(start, message.log_time), max(start, message.log_time)))
+        return True
+
+    def _check_crc(self, offset: int, stored: int, computed: int | None) -> None:
+        """The Data End record's CRC of the data section (the magic, header and every
+        record before it, as the mcap library computes it); 0 means none was written."""
+        if stored and computed is not None and not self.damage and stored != computed:
+            self._damaged(
+                offset,
+                f"data section CRC mismatch (stored {stored}, computed {computed}): a record "
+                "outside the chunks is damaged",
+                messages_lost=False,
+            )
+
+
+def _read_messages(path: str, positions: Sequence[tuple[int, int]]) -> dict:
+    """The messages at `positions` (from `_DataSection`) of the file: {position:
+    Message}. Each chunk holding some is read (and CRC-checked) once."""
+    messages = {}
+    with open(path, "rb") as f:
+        for offset in sorted({offset for offset, _ in positions}):
+            f.seek(offset)
+            opcode, length = _RECORD_HEADER.unpack(f.read(_RECORD_HEADER.size))
+            records = _records_of(opcode, f.read(length))
+            for position in positions:
+                if position[0] == offset:
+                    messages[position] = records[position[1]]
+    return messages
+
+
+def _keyframe_count(metadata: Metadata) -> int | None:
+    """The keyframe count the 'bevjax' metadata record gives (None: none or unreadable)."""
+    try:
+        return int(metadata.metadata.get("keyframes", "0")) or None
+    except ValueError:
+        return None
 
 
 class _FileScan:
-    """Everything of one MCAP file but the image bytes (kept only when no index exists).
+    """Everything of one MCAP file but the image bytes.
 
-    `images[cam]` holds (log time, camera timestamp, payload): the JPEG bytes, or, for an
-    indexed file, the topic name (the bytes are read again in `McapSource[i]`).
+    `images[cam]` holds (log time, camera timestamp, position of the message in the
+    file); `McapSource[i]` reads the bytes again (`_read_images`).
+    `damage` lists what `allow_truncated` skipped (see `_DataSection`).
     """
 
     def __init__(self, path: str, allow_truncated: bool, cameras: Sequence[str]):
-        from mcap.records import Channel, Message, Metadata, Schema
-        from mcap.stream_reader import StreamReader
-
         self.path = path
-        self.lazy = _has_chunk_index(path)
-        self.images: dict[str, list[tuple[int, int, bytes | str]]] = {c: [] for c in cameras}
+        self.images: dict[str, list[tuple[int, int, tuple[int, int]]]] = {c: [] for c in cameras}
         self.calibration: dict[str, tuple[int, CameraCalibration]] = {}
         self.static_tf: dict[str, np.ndarray] = {}
         self.ego_times: list[int] = []
@@ -216,42 +574,27 @@ class _FileScan:
         self.ego_quaternions: list[np.ndarray] = []  # [4] w, x, y, z
         self.annotations: dict[int, list] = {}
         self.expected_keyframes: int | None = None
-        self.truncated_error: str | None = None
-        last_topic, last_time = None, None
         cameras = set(cameras)
         with open(path, "rb") as f:
-            schemas: dict[int, Schema] = {}
-            channels: dict[int, Channel] = {}
-            try:
-                for record in StreamReader(f, validate_crcs=True).records:
-                    if isinstance(record, Metadata) and record.name == "bevjax":
-                        self.expected_keyframes = int(record.metadata.get("keyframes", "0")) or None
-                    elif isinstance(record, Schema):
-                        schemas[record.id] = record
-                    elif isinstance(record, Channel):
-                        channels[record.id] = record
-                    elif isinstance(record, Message):
-                        channel = channels.get(record.channel_id)
-                        if channel is None:
-                            raise McapFormatError(
-                                path,
-                                None,
-                                record.log_time,
-                                f"message on unknown channel {record.channel_id}",
-                            )
-                        schema = schemas.get(channel.schema_id)
-                        last_topic, last_time = channel.topic, record.log_time
-                        self._message(channel.topic, schema, record, cameras)
-            except McapFormatError:
-                raise
-            except Exception as e:  # mcap, zstd, lz4, struct or protobuf errors mid-file
-                where = "after this message" if last_topic else "before the first message"
-                what = f"truncated or corrupt {where}: {type(e).__name__}: {e}"
-                if not allow_truncated:
-                    raise McapFormatError(path, last_topic, last_time, what) from e
-                self.truncated_error = f"{what} (topic {last_topic}, log time {last_time} ns)"
+            section = _DataSection(f, path, allow_truncated)
+            for position, record in section:
+                if isinstance(record, Metadata) and record.name == "bevjax":
+                    self.expected_keyframes = _keyframe_count(record)
+                elif isinstance(record, Message):
+                    channel = section.channels[record.channel_id]
+                    schema = section.schemas.get(channel.schema_id)
+                    self._message(channel.topic, schema, record, position, cameras)
+        self.damage = section.damage
+        self.gaps = section.gaps + (
+            [] if section.open_gap is None else [(section.open_gap, math.inf)]
+        )
+        if section.skipped_messages:
+            self.damage.append(
+                f"{section.skipped_messages} messages whose channel or schema was in a "
+                "skipped record"
+            )
 
-    def _message(self, topic: str, schema, record, cameras: set[str]) -> None:
+    def _message(self, topic: str, schema, record, position, cameras: set[str]) -> None:
         path, log_time = self.path, record.log_time
 
         def parse(cls):
@@ -282,8 +625,7 @@ class _FileScan:
             if msg.format.lower() not in ("jpeg", "jpg", "png"):
                 raise McapFormatError(path, topic, log_time, f"unknown image format {msg.format!r}")
             stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else log_time
-            payload = topic if self.lazy else bytes(msg.data)
-            self.images[_camera_name(m.group(1))].append((log_time, stamp, payload))
+            self.images[_camera_name(m.group(1))].append((log_time, stamp, position))
             return
         m = INFO_TOPIC.match(topic)
         if m and _camera_name(m.group(1)) in cameras:
@@ -314,7 +656,8 @@ class McapSource:
         file's position is its `scene_id`.
       bev_frame: 'ego' (base_link at the keyframe time) or 'lidar' (needs base_link ->
         LIDAR_TOP on /tf).
-      allow_truncated: keep the intact keyframes before a truncation (see module doc).
+      allow_truncated: skip the damaged parts of a file, keeping every keyframe that
+        does not depend on them (see the module docstring).
       cameras: camera names (upper case) in the order of the frame's camera axis.
       can_bus_layout: 'relative' (bevjax) or 'reference' (the official absolute pose;
         see the module docstring).
@@ -382,7 +725,7 @@ class McapSource:
         ego = _EgoTrajectory(scan)
         intrinsics = self._intrinsics(scene_id, scan)
         lidar2ego = scan.static_tf.get(LIDAR_NAME, np.eye(4))
-        boxes_at, tracks = _boxes_and_tracks(scan, groups)
+        boxes_at, tracks = _boxes_and_tracks(scan)
         instance_ids = {name: i for i, name in enumerate(tracks)}
         image_hw = [
             (scan.calibration[c][1].height, scan.calibration[c][1].width) for c in self.cameras
@@ -396,7 +739,7 @@ class McapSource:
             )
             boxes = boxes_at[t_key]
             gt = _ground_truth(
-                boxes, _box_velocities(boxes, tracks, t_key), bev2global, instance_ids
+                boxes, _box_velocities(boxes, tracks, t_key, scan.gaps), bev2global, instance_ids
             )
             token = next((b["sample_token"] for b in boxes if b["sample_token"]), None)
             frames.append(
@@ -418,21 +761,35 @@ class McapSource:
         return frames
 
     def _keyframe_groups(self, scan: _FileScan) -> list[dict]:
-        """The file's complete keyframes (see `_keyframes_at`, `_group_keyframes`); a
-        truncated file adds to `truncation_errors` and `frames_lost`."""
-        if scan.truncated_error:
-            self.truncation_errors[scan.path] = scan.truncated_error
+        """The file's complete keyframes (see `_keyframes_at`, `_group_keyframes`).
+
+        Parts skipped as damaged (`allow_truncated`) also drop the keyframes that
+        depended on them (`_depends_on_gap`: an image or an ego pose may have been
+        there), add to `truncation_errors` and `frames_lost`, and are logged.
+        """
         if scan.annotations:
             groups, incomplete = _keyframes_at(sorted(scan.annotations), scan.images, self.cameras)
         else:
             groups, incomplete = _group_keyframes(scan.images, self.cameras)
-        if scan.truncated_error:
+        if scan.damage:
+            ego_times = np.sort(np.asarray(scan.ego_times, np.int64))
+            kept = [g for g in groups if not _depends_on_gap(g, ego_times, scan.gaps)]
+            self.truncation_errors[scan.path] = "; ".join(scan.damage)
             lost = (
-                incomplete
+                incomplete + len(groups) - len(kept)
                 if scan.expected_keyframes is None
-                else scan.expected_keyframes - len(groups)
+                else scan.expected_keyframes - len(kept)
             )
-            self.frames_lost += max(0, lost)
+            lost = max(0, lost)
+            self.frames_lost += lost
+            logging.warning(
+                "%s: skipped what is damaged (%s): kept %d complete keyframes, lost %d",
+                scan.path,
+                self.truncation_errors[scan.path],
+                len(kept),
+                lost,
+            )
+            groups = kept
         return groups
 
     def _intrinsics(self, scene_id: int, scan: _FileScan) -> list[np.ndarray]:
@@ -485,9 +842,7 @@ class McapSource:
         if not 0 <= index < len(self._frames):
             raise IndexError(f"frame index {index} out of range [0, {len(self._frames)})")
         meta = self._frames[index]
-        payloads = meta["_images"]
-        if any(isinstance(p, str) for _, _, p in payloads.values()):
-            payloads = _read_images(meta["_path"], payloads)
+        payloads = _read_images(meta["_path"], meta["_images"])
         images = []
         for c, cam in enumerate(self.cameras):
             log_time, _, data = payloads[cam]
@@ -513,18 +868,21 @@ class McapSource:
 def _check_streams(scan: _FileScan, cameras: Sequence[str], bev_frame: str) -> None:
     """Raise unless the file has every camera's calibration and base_link transform, ego
     poses, and (for the LiDAR BEV frame) base_link -> LIDAR_TOP."""
-    path = scan.path
+    missing = []
     for cam in cameras:
         if cam not in scan.calibration:
-            raise McapFormatError(
-                path, f"/{cam}/camera_info", None, f"missing calibration of {cam}"
-            )
+            missing.append((f"/{cam}/camera_info", f"missing calibration of {cam}"))
         if cam not in scan.static_tf:
-            raise McapFormatError(path, TF_TOPIC, None, f"missing transform base_link -> {cam}")
+            missing.append((TF_TOPIC, f"missing transform base_link -> {cam}"))
     if not scan.ego_times:
-        raise McapFormatError(path, TF_TOPIC, None, "no ego pose (map -> base_link) transforms")
+        missing.append((TF_TOPIC, "no ego pose (map -> base_link) transforms"))
     if bev_frame == "lidar" and LIDAR_NAME not in scan.static_tf:
-        raise McapFormatError(path, TF_TOPIC, None, f"missing transform base_link -> {LIDAR_NAME}")
+        missing.append((TF_TOPIC, f"missing transform base_link -> {LIDAR_NAME}"))
+    if missing:
+        topic, what = missing[0]
+        if scan.damage:
+            what += f" (it may have been in what was skipped as damaged: {scan.damage[0]})"
+        raise McapFormatError(scan.path, topic, None, what)
 
 
 class _EgoTrajectory:
@@ -556,39 +914,60 @@ class _EgoTrajectory:
 
 
 def _boxes_and_tracks(
-    scan: _FileScan, groups: list[dict]
+    scan: _FileScan,
 ) -> tuple[dict[int, list[dict]], dict[str, list[tuple[int, np.ndarray]]]]:
-    """Boxes (`_entity_boxes`) by keyframe log time, and each instance's track: (log time,
-    global translation `[3]`) at the keyframes that have it, in time order."""
+    """Boxes (`_entity_boxes`) by annotation log time, and each instance's track: (log
+    time, global translation `[3]`) at the annotation times that have it, in time order
+    (every annotation counts, as in the nuScenes tables, with or without its images)."""
     boxes_at: dict[int, list[dict]] = {}
     tracks: dict[str, list[tuple[int, np.ndarray]]] = {}
-    for g in groups:
+    for t in sorted(scan.annotations):
         boxes = []
-        for update in scan.annotations.get(g["log_time"], []):
+        for update in scan.annotations[t]:
             for entity in update.entities:
                 boxes.extend(_entity_boxes(entity))
-        boxes_at[g["log_time"]] = boxes
+        boxes_at[t] = boxes
         for b in boxes:
-            tracks.setdefault(b["instance"], []).append((g["log_time"], b["translation"]))
+            tracks.setdefault(b["instance"], []).append((t, b["translation"]))
     return boxes_at, tracks
 
 
 def _box_velocities(
-    boxes: list[dict], tracks: dict[str, list[tuple[int, np.ndarray]]], t_key: int
+    boxes: list[dict],
+    tracks: dict[str, list[tuple[int, np.ndarray]]],
+    t_key: int,
+    gaps: Sequence[tuple[float, float]] = (),
 ) -> np.ndarray:
     """Devkit velocities `[M, 3]` (global; NaN where unknown) of the keyframe's boxes, from
-    each instance's neighbouring keyframes on its track."""
+    each instance's neighbouring annotations on its track.
+
+    Unknown too where a neighbour may be in one of `gaps` (log times around what was
+    skipped as damaged): one between the box and the neighbour on its track, or within
+    the devkit's reach where the track has none, would have given another velocity.
+    """
+    reach = int(2 * MAX_VELOCITY_TIME_DIFF * 1e9)
+
+    def clear(lo: float, hi: float) -> bool:
+        return not any(start < hi and lo < end for start, end in gaps)
+
     velocity = np.zeros((len(boxes), 3))
     for k, b in enumerate(boxes):
         track = tracks[b["instance"]]
         j = next(i for i, (t, _) in enumerate(track) if t == t_key)
         first = track[j - 1] if j > 0 else track[j]
         last = track[j + 1] if j + 1 < len(track) else track[j]
-        velocity[k] = devkit_velocity(
-            [first[1], last[1]],
-            [first[0] * 1e-9, last[0] * 1e-9],
-            j > 0,
-            j + 1 < len(track),
+        known = clear(first[0] if j > 0 else t_key - reach, t_key) and clear(
+            t_key, last[0] if j + 1 < len(track) else t_key + reach
+        )
+        velocity[k] = (
+            devkit_velocity(
+                [first[1], last[1]],
+                [first[0] * 1e-9, last[0] * 1e-9],
+                j > 0,
+                j + 1 < len(track),
+            )
+            if known
+            else np.nan
         )
     return velocity
 
@@ -624,35 +1003,28 @@ def _ground_truth(
 
 
 def _read_images(path: str, wanted: dict) -> dict:
-    """Re-read the images of one keyframe from an indexed file.
+    """Read the images of one keyframe again.
 
-    `wanted[cam] = (log time, camera timestamp, topic)` -> `(log time, timestamp, bytes)`.
+    `wanted[cam] = (log time, camera timestamp, position)` -> `(log time, timestamp,
+    bytes)`, position as `_DataSection` yields it.
     """
-    from mcap.reader import SeekingReader
-
-    targets = {(topic, lt, st): cam for cam, (lt, st, topic) in wanted.items()}
-    start = min(lt for lt, _, _ in wanted.values())
-    end = max(lt for lt, _, _ in wanted.values()) + 1
+    try:
+        messages = _read_messages(path, [position for _, _, position in wanted.values()])
+    except Exception as e:  # the file changed or broke since it was indexed
+        start = min(lt for lt, _, _ in wanted.values())
+        raise McapFormatError(path, None, start, f"cannot re-read keyframe images: {e}") from e
     found = {}
-    with open(path, "rb") as f:
+    for cam, (log_time, stamp, position) in wanted.items():
+        topic = f"/{cam}/image_rect_compressed"
+        message = messages.get(position)
+        if not isinstance(message, Message) or message.log_time != log_time:
+            raise McapFormatError(path, topic, log_time, "image message not found when re-reading")
+        msg = CompressedImage()
         try:
-            messages = SeekingReader(f).iter_messages(
-                topics=sorted({t for _, _, t in wanted.values()}),
-                starting_at=start,
-                ending_before=end,
-            )
-            for _, channel, message in messages:
-                msg = CompressedImage()
-                msg.ParseFromString(message.data)
-                stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else message.log_time
-                cam = targets.get((channel.topic, message.log_time, stamp))
-                if cam is not None:
-                    found[cam] = (message.log_time, stamp, bytes(msg.data))
+            msg.ParseFromString(message.data)
         except Exception as e:
-            raise McapFormatError(path, None, start, f"cannot re-read keyframe images: {e}") from e
-    for cam, (lt, _, topic) in wanted.items():
-        if cam not in found:
-            raise McapFormatError(path, topic, lt, "image message not found when re-reading")
+            raise McapFormatError(path, topic, log_time, "corrupt foxglove.CompressedImage") from e
+        found[cam] = (log_time, stamp, bytes(msg.data))
     return found
 
 
@@ -681,6 +1053,22 @@ def _keyframes_at(
         else:
             incomplete += 1
     return groups, incomplete
+
+
+def _depends_on_gap(group: dict, ego_times: np.ndarray, gaps: Sequence[tuple]) -> bool:
+    """Whether keyframe `group` may have lost data in one of `gaps` ((start, end) log
+    times around a skipped part): its images' search window (KEYFRAME_GROUP_WINDOW_NS
+    around its time), or the pair of ego poses (`ego_times [P]`, sorted) an ego pose it
+    needs is interpolated between, overlaps one. Such a keyframe would look complete
+    but with another image or a pose interpolated across the gap."""
+    t_key = group["log_time"]
+    lo, hi = t_key - KEYFRAME_GROUP_WINDOW_NS, t_key + KEYFRAME_GROUP_WINDOW_NS
+    if len(ego_times):
+        for t in (t_key, *group["stamps"].values()):
+            i = int(np.searchsorted(ego_times, t))
+            lo = min(lo, int(ego_times[max(i - 1, 0)]))
+            hi = max(hi, int(ego_times[min(i, len(ego_times) - 1)]))
+    return any(start < hi and lo < end for start, end in gaps)
 
 
 def _group_keyframes(images: dict, cameras: Sequence[str]) -> tuple[list[dict], int]:
@@ -758,7 +1146,12 @@ class _RawWriter:
         from mcap.writer import CompressionType, Writer
 
         self._file = open(path, "wb")  # noqa: SIM115
-        self.writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.writer = Writer(
+            self._file,
+            chunk_size=chunk_size,
+            compression=CompressionType.ZSTD,
+            enable_data_crcs=True,  # the Data End record's CRC of the data section
+        )
         self.writer.start(profile="", library="bevjax")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -833,7 +1226,12 @@ def _annotation_entity(scene, rendered, m: int, t_key: int, sample_token: str) -
 
 
 class SceneMcapWriter:
-    """Writes one synthetic scene as an MCAP file in the SPEC 7 layout (zstd chunks)."""
+    """Writes one synthetic scene as an MCAP file in the SPEC 7 layout (zstd chunks).
+
+    Messages go in log-time order (the ego poses at the camera times are interleaved
+    with the keyframe's other messages); the static base_link transforms come first, at
+    the first message's log time.
+    """
 
     def __init__(
         self,
@@ -847,30 +1245,37 @@ class SceneMcapWriter:
         self.raw = _RawWriter(path, chunk_size)
         self.case = str.lower if lower_case else (lambda s: s)
         self.raw.writer.add_metadata("bevjax", {"scene": scene.name, "keyframes": str(num_samples)})
-        t0 = scene.start_time_us * 1000
-        rig = scene.rig
+        self._static_written = False
+
+    def _write_static(self, t_ns: int) -> None:
+        """The base_link -> camera / LiDAR calibration transforms, at `t_ns`."""
+        rig, case = self.scene.rig, self.case
         for c, cam in enumerate(CAMERA_NAMES):
             self.raw.write(
-                TF_TOPIC, _frame_transform("base_link", self.case(cam), rig["cam2ego"][c], t0), t0
+                TF_TOPIC, _frame_transform("base_link", case(cam), rig["cam2ego"][c], t_ns), t_ns
             )
         self.raw.write(
-            TF_TOPIC, _frame_transform("base_link", self.case(LIDAR_NAME), scene.lidar2ego, t0), t0
+            TF_TOPIC,
+            _frame_transform("base_link", case(LIDAR_NAME), self.scene.lidar2ego, t_ns),
+            t_ns,
         )
+        self._static_written = True
 
     def write_sample(self, k: int, rendered, jpegs: Sequence[bytes]) -> None:
         scene, rig, case = self.scene, self.scene.rig, self.case
         t_key = rendered.lidar_time_us * 1000
-        self.raw.write(
-            TF_TOPIC, _frame_transform("map", "base_link", rendered.lidar_ego2global, t_key), t_key
-        )
+        messages = [
+            (
+                t_key,
+                TF_TOPIC,
+                _frame_transform("map", "base_link", rendered.lidar_ego2global, t_key),
+            )
+        ]
         h, w = rig["image_hw"]
         for c, cam in enumerate(CAMERA_NAMES):
             t_cam = rendered.camera_times_us[c] * 1000
-            self.raw.write(
-                TF_TOPIC,
-                _frame_transform("map", "base_link", rendered.camera_ego2global[c], t_cam),
-                t_cam,
-            )
+            pose = _frame_transform("map", "base_link", rendered.camera_ego2global[c], t_cam)
+            messages.append((t_cam, TF_TOPIC, pose))
             K = rig["K"][c]
             P = np.concatenate([K, np.zeros((3, 1))], axis=1)
             info = CameraCalibration(
@@ -884,18 +1289,25 @@ class SceneMcapWriter:
                 R=np.eye(3).ravel().tolist(),
                 P=P.ravel().tolist(),
             )
-            self.raw.write(f"/{case(cam)}/camera_info", info, t_key)
+            messages.append((t_key, f"/{case(cam)}/camera_info", info))
             image = CompressedImage(
                 timestamp=_to_stamp(t_cam), frame_id=case(cam), data=jpegs[c], format="jpeg"
             )
-            self.raw.write(f"/{case(cam)}/image_rect_compressed", image, t_key)
+            messages.append((t_key, f"/{case(cam)}/image_rect_compressed", image))
         sample_token = _token(scene.seed, scene.name, "sample", k)
         update = SceneUpdate()
         for m in range(len(rendered.instance)):
             update.entities.append(_annotation_entity(scene, rendered, m, t_key, sample_token))
-        self.raw.write(ANNOTATION_TOPIC, update, t_key)
+        messages.append((t_key, ANNOTATION_TOPIC, update))
+        messages.sort(key=lambda m: m[0])  # stable: same-time messages keep their order
+        if not self._static_written:
+            self._write_static(messages[0][0])
+        for log_time, topic, message in messages:
+            self.raw.write(topic, message, log_time)
 
     def close(self) -> None:
+        if not self._static_written:
+            self._write_static(self.scene.start_time_us * 1000)
         self.raw.close()
 
 
@@ -939,33 +1351,44 @@ class McapDetectionWriter:
             self._copy(copy_from)
 
     def _copy(self, source: str) -> None:
-        from mcap.reader import make_reader
-
+        """Every message, metadata record and attachment of `source`, in file order
+        (`_DataSection`: a damaged input raises McapFormatError naming it)."""
+        writer = self.raw.writer
         schemas, channels = {}, {}
         with open(source, "rb") as f:
-            reader = make_reader(f)
-            try:
-                for schema, channel, message in reader.iter_messages(log_time_order=False):
-                    if channel.id not in channels:
-                        sid = 0
-                        if schema is not None:
-                            if schema.id not in schemas:
-                                schemas[schema.id] = self.raw.writer.register_schema(
-                                    schema.name, schema.encoding, schema.data
-                                )
-                            sid = schemas[schema.id]
-                        channels[channel.id] = self.raw.writer.register_channel(
-                            channel.topic, channel.message_encoding, sid, dict(channel.metadata)
-                        )
-                    self.raw.writer.add_message(
-                        channels[channel.id],
-                        message.log_time,
-                        message.data,
-                        message.publish_time,
-                        message.sequence,
+            section = _DataSection(f, source, allow_truncated=False)
+            for _, record in section:
+                if isinstance(record, Metadata):
+                    writer.add_metadata(record.name, record.metadata)
+                elif isinstance(record, Attachment):
+                    writer.add_attachment(
+                        record.create_time,
+                        record.log_time,
+                        record.name,
+                        record.media_type,
+                        record.data,
                     )
-            except Exception as e:
-                raise McapFormatError(source, None, None, f"cannot copy input streams: {e}") from e
+                else:
+                    channel = section.channels[record.channel_id]
+                    if channel.id not in channels:
+                        schema = section.schemas.get(channel.schema_id)
+                        if schema is not None and schema.id not in schemas:
+                            schemas[schema.id] = writer.register_schema(
+                                schema.name, schema.encoding, schema.data
+                            )
+                        channels[channel.id] = writer.register_channel(
+                            channel.topic,
+                            channel.message_encoding,
+                            0 if schema is None else schemas[schema.id],
+                            dict(channel.metadata),
+                        )
+                    writer.add_message(
+                        channels[channel.id],
+                        record.log_time,
+                        record.data,
+                        record.publish_time,
+                        record.sequence,
+                    )
 
     def write(
         self,

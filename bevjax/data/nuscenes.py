@@ -67,8 +67,37 @@ TABLES = (
 )
 
 
+# The fields the reader indexes in each table's records, besides 'token' (fields it
+# reads with a default, e.g. sample_data's 'is_key_frame' or an annotation's
+# 'attribute_tokens', may be absent). Checked once, when the tables load.
+REQUIRED_FIELDS = {
+    "scene": ("name", "first_sample_token"),
+    "sample": ("timestamp", "next"),
+    "sample_data": ("sample_token", "ego_pose_token", "calibrated_sensor_token", "filename"),
+    "calibrated_sensor": ("sensor_token", "rotation", "translation"),
+    "ego_pose": ("rotation", "translation"),
+    "sample_annotation": (
+        "sample_token",
+        "instance_token",
+        "translation",
+        "size",
+        "rotation",
+        "prev",
+        "next",
+    ),
+    "instance": ("category_token",),
+    "category": ("name",),
+    "attribute": ("name",),
+    "sensor": ("channel",),
+}
+
+
 class _Tables:
-    """The JSON tables of one version, indexed by token; lookups name file and referrer."""
+    """The JSON tables of one version, indexed by token; lookups name file and referrer.
+
+    Every record is a JSON object with a 'token' and the table's REQUIRED_FIELDS (checked
+    on loading), so the reader indexes them without a KeyError.
+    """
 
     def __init__(self, root: str, version: str):
         self.dir = os.path.join(root, version)
@@ -81,10 +110,8 @@ class _Tables:
             if not os.path.isfile(path):
                 raise DataFormatError(f"missing nuScenes table {path}")
             rows = self.rows[table] = read_json(path, list, "a JSON list of records")
-            try:
-                self.by_token[table] = {r["token"]: r for r in rows}
-            except (KeyError, TypeError) as e:
-                raise DataFormatError(f"{path}: a record has no 'token'") from e
+            _check_records(path, rows, ("token", *REQUIRED_FIELDS.get(table, ())))
+            self.by_token[table] = {r["token"]: r for r in rows}
 
     def path(self, table: str) -> str:
         return os.path.join(self.dir, f"{table}.json")
@@ -106,11 +133,67 @@ class _Tables:
                 f"{self.path(table)}: record {record.get('token')!r} has no field {key!r}"
             ) from None
 
+    def numbers(
+        self, table: str, records: Sequence[dict], key: str, shape: tuple[int, ...]
+    ) -> np.ndarray:
+        """Field `key` of each record as `[len(records), *shape] float64`; a value that is
+        not finite numbers of that shape (for 'rotation': a non-zero quaternion w, x, y, z)
+        raises naming the file, the record and the field."""
+        nonzero = key == "rotation"
+        try:
+            values = np.asarray([r[key] for r in records], np.float64)
+        except (TypeError, ValueError):
+            values = None
+        if (
+            values is not None
+            and values.shape == (len(records), *shape)
+            and np.all(np.isfinite(values))
+            and (not nonzero or np.all(np.any(values, axis=-1)))
+        ):
+            return values
+        if not records:
+            return np.zeros((0, *shape))
+        bad = next(r for r in records if not _is_numbers(r[key], shape, nonzero))
+        expected = f"{shape[0]} finite numbers" if shape else "a finite number"
+        expected = "a non-zero quaternion (w, x, y, z)" if nonzero else expected
+        raise DataFormatError(
+            f"{self.path(table)}: record {bad['token']!r} has {key}={bad[key]!r}, "
+            f"expected {expected}"
+        )
 
-def _record_transforms(records: list[dict]) -> np.ndarray:
+
+def _is_numbers(value, shape: tuple[int, ...], nonzero: bool) -> bool:
+    """Whether `value` is finite numbers of `shape` (not all zero if `nonzero`)."""
+    try:
+        array = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        return False
+    return (
+        array.shape == shape
+        and bool(np.all(np.isfinite(array)))
+        and (not nonzero or bool(np.any(array)))
+    )
+
+
+def _check_records(path: str, rows: list, fields: Sequence[str]) -> None:
+    """Raise (naming `path`, the record and the field) unless every row is a JSON object
+    with every one of `fields`."""
+    required = frozenset(fields)
+    for i, row in enumerate(rows):
+        if not isinstance(row, dict):
+            raise DataFormatError(f"{path}: record {i} is a {type(row).__name__}, not an object")
+        if not required <= row.keys():
+            missing = next(f for f in fields if f not in row)
+            name = repr(row["token"]) if "token" in row else str(i)
+            raise DataFormatError(f"{path}: record {name} has no field {missing!r}")
+        if not isinstance(row["token"], str):
+            raise DataFormatError(f"{path}: record {i} has token {row['token']!r}, not a string")
+
+
+def _record_transforms(tables: _Tables, table: str, records: list[dict]) -> np.ndarray:
     """Rigid transforms `[n, 4, 4]` of records with 'rotation' (wxyz) and 'translation'."""
-    q = np.asarray([r["rotation"] for r in records], np.float64).reshape(-1, 4)
-    t = np.asarray([r["translation"] for r in records], np.float64).reshape(-1, 3)
+    q = tables.numbers(table, records, "rotation", (4,))
+    t = tables.numbers(table, records, "translation", (3,))
     return poses.make_transform(poses.quat_to_matrix(q), t)
 
 
@@ -196,7 +279,7 @@ def _index_frames(
             continue
         scene_start = None
         for token, sample in _scene_samples(tables, scene):
-            t_sample = 1e-6 * sample["timestamp"]
+            t_sample = 1e-6 * tables.numbers("sample", [sample], "timestamp", ())[0]
             scene_start = t_sample if scene_start is None else scene_start
             frame, ego_quaternion = _keyframe(
                 lookups,
@@ -287,13 +370,16 @@ class _Lookups:
 
     def sample_time(self, token: str, referrer: str) -> float:
         """Seconds (the sample record's microseconds)."""
-        return 1e-6 * self.tables.get("sample", token, referrer=referrer)["timestamp"]
+        sample = self.tables.get("sample", token, referrer=referrer)
+        return 1e-6 * self.tables.numbers("sample", [sample], "timestamp", ())[0]
 
     def calibration(self, token: str, referrer: str) -> tuple[dict, np.ndarray]:
         """The calibrated_sensor record and its sensor -> ego transform `[4, 4]`."""
         record = self.tables.get("calibrated_sensor", token, referrer=referrer)
         if token not in self._sensor_pose:
-            self._sensor_pose[token] = _record_transforms([record])[0]
+            self._sensor_pose[token] = _record_transforms(
+                self.tables, "calibrated_sensor", [record]
+            )[0]
         return record, self._sensor_pose[token]
 
     def sensor_sample_data(self, token: str, cameras: tuple[str, ...]) -> list[dict]:
@@ -334,7 +420,7 @@ class _Lookups:
             else ann
         )
         return devkit_velocity(
-            [first["translation"], last["translation"]],
+            list(self.tables.numbers("sample_annotation", [first, last], "translation", (3,))),
             [
                 self.sample_time(first["sample_token"], ref),
                 self.sample_time(last["sample_token"], ref),
@@ -390,7 +476,7 @@ def _keyframe(
         tables.get("ego_pose", sd["ego_pose_token"], referrer=f"sample_data {sd['token']}")
         for sd in sds
     ]
-    ego2global = _record_transforms(ego_records)
+    ego2global = _record_transforms(tables, "ego_pose", ego_records)
     lidar_sd = sds[0]
     _, lidar2ego = lookups.calibration(
         lidar_sd["calibrated_sensor_token"], f"sample_data {lidar_sd['token']}"
@@ -411,7 +497,7 @@ def _keyframe(
         "image_paths": paths,
         "image_hw": hws,
     }
-    return frame, ego_records[0]["rotation"]
+    return frame, tables.numbers("ego_pose", ego_records[:1], "rotation", (4,))[0].tolist()
 
 
 def _camera_projections(
@@ -442,9 +528,22 @@ def _camera_projections(
         Ks.append(K)
         cam2bev.append(global2bev @ ego2global[c] @ cam2ego)
         paths.append(os.path.join(root, sd["filename"]))
-        hws.append((int(sd["height"]), int(sd["width"])) if sd.get("height") else None)
+        hws.append(_image_hw(tables, sd))
     lidar2img = poses.lidar2img_from_calibration(np.stack(Ks), np.stack(cam2bev))
     return lidar2img, paths, hws
+
+
+def _image_hw(tables: _Tables, sd: dict) -> tuple[int, int] | None:
+    """(height, width) a camera's sample_data record gives, None where it gives none."""
+    if not sd.get("height") and not sd.get("width"):
+        return None
+    try:
+        return int(sd["height"]), int(sd["width"])
+    except (KeyError, TypeError, ValueError):
+        raise DataFormatError(
+            f"{tables.path('sample_data')}: record {sd['token']!r} has height="
+            f"{sd.get('height')!r} and width={sd.get('width')!r}, expected two integers"
+        ) from None
 
 
 def _ground_truth(lookups: _Lookups, anns: list[dict], bev2global: np.ndarray) -> dict:
@@ -453,21 +552,17 @@ def _ground_truth(lookups: _Lookups, anns: list[dict], bev2global: np.ndarray) -
     `gt_instance [M] int32`."""
     tables = lookups.tables
     num = len(anns)
-    translation = np.zeros((num, 3))
-    size = np.zeros((num, 3))
-    rotation = np.zeros((num, 3, 3))
+    translation = tables.numbers("sample_annotation", anns, "translation", (3,))
+    size = tables.numbers("sample_annotation", anns, "size", (3,))
+    rotation = poses.quat_to_matrix(tables.numbers("sample_annotation", anns, "rotation", (4,)))
     velocity = np.zeros((num, 3))
     labels = np.zeros(num, np.int32)
     attrs = np.full(num, -1, np.int32)
     vis = np.zeros(num, np.int32)
     num_pts = np.zeros(num, np.int32)
     inst = np.zeros(num, np.int32)
-    if num:
-        rotation = poses.quat_to_matrix(np.asarray([a["rotation"] for a in anns], np.float64))
     for m, ann in enumerate(anns):
         ref = f"sample_annotation {ann['token']}"
-        translation[m] = ann["translation"]
-        size[m] = ann["size"]
         velocity[m] = lookups.velocity(ann, ref)
         labels[m] = lookups.label_of_instance[ann["instance_token"]]
         inst[m] = lookups.instance_index[ann["instance_token"]]
