@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import ast
+import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -78,6 +79,9 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.heatmap_head = False
     # ... with a velocity branch (L1 at each GT centre cell): the BEV must carry motion.
     m.heatmap_velocity = False
+    # Object queries: 'learned' (the paper's table of Q queries and reference points) or
+    # 'heatmap' (at the top-Q peaks of the heatmap head, which it needs; not in the paper).
+    m.query_init = "learned"
     # Map segmentation head (SPEC 4; paper Table 5): a mask decoder with one query per
     # class of bevjax.constants.SEG_CLASSES, trained where the data has BEV masks
     # (the synthetic world; nuScenes map rasters are not read yet).
@@ -218,6 +222,11 @@ def _parallel_config(preset: str) -> ml_collections.ConfigDict:
     p.num_devices = 0  # 0: all local devices (times processes)
     # Multi-host: call jax.distributed.initialize() (also when BEVJAX_DISTRIBUTED=1).
     p.distributed = False
+    # Its arguments; unset ('' / -1) leaves them to JAX: JAX_COORDINATOR_ADDRESS or a
+    # detected cluster (SLURM, Open MPI, ...).
+    p.coordinator_address = ""  # host:port of process 0's coordinator
+    p.num_processes = -1
+    p.process_id = -1
     return p
 
 
@@ -307,12 +316,16 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Mapping[str, A
             raise KeyError(f"--set {key}: the config has no field {leaf!r}")
         if isinstance(node[leaf], tuple) and isinstance(value, list):
             value = tuple(value)
-        node[leaf] = value
+        try:
+            node[leaf] = value
+        except TypeError as e:  # ml_collections names only the leaf
+            raise ValueError(f"--set {key}={value!r}: {e}") from None
 
 
 # ------------------------------------------------------------------ validation
 HISTORY_ALIGNMENTS = ("exact", "reference")
 CAN_BUS_MODES = ("relative", "reference")
+QUERY_INITS = ("learned", "heatmap")
 DTYPES = ("float32", "bfloat16")
 SCA_MODES = ("local", "points", "global")
 OFFSETS_FROM = ("query_and_history", "query")
@@ -323,13 +336,39 @@ def _one_of(name: str, value: Any, choices: Sequence[Any]) -> None:
         raise ValueError(f"config.{name} must be one of {tuple(choices)}, got {value!r}")
 
 
+def _positive_int(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"config.{name} must be a positive integer, got {value!r}")
+
+
+def _size(name: str, value: Any, allow_empty: bool = False) -> None:
+    """An (H, W) pair of positive integers (or () / None where allowed)."""
+    if allow_empty and not value:
+        return
+    if not isinstance(value, (tuple, list)) or len(value) != 2:
+        raise ValueError(f"config.{name} must be an (H, W) pair, got {value!r}")
+    for v in value:
+        _positive_int(name, v)
+
+
 def validate_model(m: ml_collections.ConfigDict) -> None:
     """The switches of `config.model` that build_model and the frame step read."""
+    for name in ("embed_dims", "num_heads", "num_queries", "num_encoder_layers"):
+        _positive_int(f"model.{name}", m[name])
+    _size("model.image_hw", m.image_hw)
+    _size("model.bev_hw", m.bev_hw)
+    _size("model.image_valid_hw", m.image_valid_hw, allow_empty=True)
     _one_of("model.dtype", m.dtype, DTYPES)
     _one_of("model.sca", m.sca, SCA_MODES)
     _one_of("model.offsets_from", m.offsets_from, OFFSETS_FROM)
     _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
     _one_of("model.can_bus_mode", m.can_bus_mode, CAN_BUS_MODES)
+    _one_of("model.query_init", m.get("query_init", "learned"), QUERY_INITS)
+    if m.get("query_init", "learned") == "heatmap" and not m.heatmap_head:
+        raise ValueError(
+            "config.model.query_init='heatmap' places the object queries at the peaks of "
+            "the heatmap head: set config.model.heatmap_head=True"
+        )
     if m.embed_dims % m.num_heads:
         raise ValueError(
             f"config.model.embed_dims ({m.embed_dims}) must be divisible by num_heads "
@@ -348,21 +387,22 @@ def validate(config: ml_collections.ConfigDict) -> None:
     the data feeds what the model expects. A ValueError names the fields."""
     validate_model(config.model)
     m, d = config.model, config.data
+    _size("data.image_hw", d.image_hw)
+    _size("data.resize_hw", d.resize_hw, allow_empty=True)
+    _positive_int("train.clip_length", config.train.clip_length)
     data_hw, model_hw = tuple(d.image_hw), tuple(m.image_hw)
     if data_hw != model_hw:
         raise ValueError(
             f"config.data.image_hw={data_hw} (what the loader produces) differs from "
             f"config.model.image_hw={model_hw} (what the model expects)"
         )
-    valid_hw = tuple(m.image_valid_hw)
+    valid_hw = tuple(m.image_valid_hw or ())
     if d.resize_hw and valid_hw and tuple(d.resize_hw) != valid_hw:
         raise ValueError(
             f"config.model.image_valid_hw={valid_hw} (the image inside the padding, zeroed "
             f"outside after normalisation) differs from config.data.resize_hw="
             f"{tuple(d.resize_hw)} (what the loader resizes to before padding)"
         )
-    if int(config.train.clip_length) < 1:
-        raise ValueError(f"config.train.clip_length must be >= 1, got {config.train.clip_length}")
 
 
 # ---------------------------------------------------------- experiment presets
@@ -438,6 +478,10 @@ def synthetic_config(
     m.cnn_strides = (2, 2, 2, 1)
     m.heatmap_head = True
     m.sca_offset_init_scale = 0.25
+    # Object queries at the heatmap's top peaks instead of the learned table: the DETR
+    # decoder then starts next to the objects and only refines (temporal nano, 1200
+    # steps, seed 0: NDS 0.117 / mAP 0.079 against 0.077 / 0.026; docs/temporal_gain.md).
+    m.query_init = "heatmap"
     # Detection and map segmentation trained jointly (paper Table 4; the world has BEV
     # masks). Temporal nano, 1200 steps, one run each: NDS 0.077 / mAP 0.035 with the
     # head against 0.066 / 0.021 without.

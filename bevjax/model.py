@@ -97,6 +97,7 @@ class BEVFormer(nn.Module, kw_only=True):
     dropout: float = 0.1
     heatmap_head: bool = False  # auxiliary BEV centre heatmap (training aid, not in the paper)
     heatmap_velocity: bool = False  # ... and a velocity per centre cell
+    query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)
     seg_classes: int = 5
     seg_layers: int = 2
@@ -177,7 +178,10 @@ class BEVFormer(nn.Module, kw_only=True):
 
     def detect(self, bev: jax.Array, train: bool = False) -> tuple[jax.Array, jax.Array]:
         """The detection head alone: bev [B, H*W, C] -> (cls_logits, box_code)."""
-        return self.head(bev, tuple(self.bev_hw), not train)
+        dense = self.heatmap(bev, tuple(self.bev_hw)) if self.heatmap_head else {}
+        return self.head(
+            bev, tuple(self.bev_hw), not train, dense.get("logits"), dense.get("velocity")
+        )
 
     def __call__(
         self,
@@ -207,14 +211,16 @@ class BEVFormer(nn.Module, kw_only=True):
         )
         outputs = {"bev": bev.astype(jnp.float32), "diagnostics": diagnostics}
         if with_head:
-            cls_logits, box_code = self.head(bev, tuple(self.bev_hw), deterministic)
-            outputs["cls_logits"] = cls_logits
-            outputs["box_code"] = box_code
-            if self.heatmap_head:
-                dense = self.heatmap(bev, tuple(self.bev_hw))
+            dense = self.heatmap(bev, tuple(self.bev_hw)) if self.heatmap_head else {}
+            if dense:
                 outputs["bev_heatmap"] = dense["logits"]
                 if "velocity" in dense:
                     outputs["bev_velocity"] = dense["velocity"]
+            cls_logits, box_code = self.head(
+                bev, tuple(self.bev_hw), deterministic, dense.get("logits"), dense.get("velocity")
+            )
+            outputs["cls_logits"] = cls_logits
+            outputs["box_code"] = box_code
             if self.seg_head:
                 outputs["seg_logits"] = self.segmentation(bev, tuple(self.bev_hw), deterministic)
         return outputs

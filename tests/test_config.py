@@ -54,7 +54,11 @@ def test_modules_take_keyword_fields_only():
         ({"model.history_alignment": "reference"}, "can_bus_mode='reference' too"),
         ({"data.image_hw": (480, 640)}, r"data\.image_hw=\(480, 640\)"),
         ({"data.resize_hw": (400, 800)}, r"image_valid_hw=\(450, 800\)"),
-        ({"train.clip_length": 0}, "clip_length must be >= 1"),
+        ({"train.clip_length": 0}, r"clip_length must be a positive integer, got 0"),
+        ({"model.num_heads": 0}, r"num_heads must be a positive integer"),
+        ({"model.image_hw": None}, r"model\.image_hw must be an \(H, W\) pair, got None"),
+        ({"model.query_init": "anchors"}, r"model\.query_init must be one of"),
+        ({"model.query_init": "heatmap"}, "heatmap_head=True"),
     ],
 )
 def test_validate_names_the_fields(change, message):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap_files import top_level_records, write_scene
 from torch_format import save_state_dict
@@ -209,15 +209,18 @@ VALUES = ("0", "-1", "1.5", "1e309", "True", "None", "'x'", "abc", "()", "(1, 2)
 # What validate() crashes on (reported; config.py is not this file's to fix): None for
 # the fields it does arithmetic or tuple() on, and num_heads=0 (a modulo by zero). The
 # xfail tests below keep them in view.
-NONE_CRASHES = (
-    "data.image_hw",
-    "model.image_hw",
-    "model.image_valid_hw",
-    "model.embed_dims",
-    "model.num_heads",
-    "train.clip_length",
-)
-KNOWN_CRASHES = {(field, "None") for field in NONE_CRASHES} | {("model.num_heads", "0")}
+# Once crashes of validate (ZeroDivisionError, bare TypeError), now reported errors.
+FOUND_CRASHES = [
+    (field, "None")
+    for field in (
+        "data.image_hw",
+        "model.image_hw",
+        "model.image_valid_hw",
+        "model.embed_dims",
+        "model.num_heads",
+        "train.clip_length",
+    )
+] + [("model.num_heads", "0")]
 
 
 def _typo(key: str, kind: int) -> str:
@@ -240,7 +243,6 @@ def test_mistyped_overrides_give_a_reported_error():
     @settings(FUZZ, max_examples=300)
     @given(items=st.lists(item, min_size=1, max_size=3))
     def override(items):
-        assume(not any((key, value) in KNOWN_CRASHES for key, _, value in items))
         texts = [f"{_typo(key, kind)}={value}" for key, kind, value in items]
         config = config_lib.get_config("nano")
         try:
@@ -252,9 +254,8 @@ def test_mistyped_overrides_give_a_reported_error():
     override()
 
 
-@pytest.mark.xfail(strict=True, reason="config.validate crashes (reported, config.py)")
-@pytest.mark.parametrize("key, value", sorted(KNOWN_CRASHES))
-def test_known_validate_crashes(key, value):
+@pytest.mark.parametrize("key, value", FOUND_CRASHES)
+def test_found_validate_crashes_are_reported(key, value):
     config = config_lib.get_config("nano")
     try:
         config_lib.apply_overrides(config, config_lib.parse_overrides([f"{key}={value}"]))

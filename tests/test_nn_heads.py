@@ -61,3 +61,98 @@ def test_examples_are_independent_and_gradients_reach_the_bev(head_and_variables
     assert np.all(np.abs(np.asarray(grad)).sum(-1) > 0)  # every cell influences the masks
     with pytest.raises(ValueError, match="bev"):
         head.apply(variables, jnp.asarray(bev[:, :-1]), HW)
+
+
+# ------------------------------------------------------------ heatmap-placed queries
+def test_heatmap_peaks_by_hand():
+    """Local maxima of the best class score (3x3), best first; the class is the peak's
+    argmax; with fewer peaks than asked, the best other cells follow."""
+    from bevjax.nn.heads import heatmap_peaks
+
+    h, w, k = 4, 5, 3
+    heat = np.full((1, h * w, 2), -5.0, np.float32)
+    heat[0, 1 * w + 1, 0] = 3.0  # peak of class 0 at (row 1, col 1)
+    heat[0, 1 * w + 2, 1] = 2.0  # neighbour of it: not a peak
+    heat[0, 3 * w + 4, 1] = 1.0  # peak of class 1 at the corner (row 3, col 4)
+    cells, labels = heatmap_peaks(jnp.asarray(heat), (h, w), k)
+    cells, labels = np.asarray(cells)[0], np.asarray(labels)[0]
+    assert cells[:2].tolist() == [1 * w + 1, 3 * w + 4]
+    assert labels[:2].tolist() == [0, 1]
+    # Cells of the flat -5 background equal their neighbourhood's maximum, so they count
+    # as peaks and rank above the non-peak (1, 2) despite its higher score.
+    assert heat[0, cells[2]].max() == -5.0
+    # On a rising background only the two real peaks remain; the best other cell, (1, 2),
+    # fills the third slot.
+    ramp = -5.0 + 1e-3 * np.arange(h * w, dtype=np.float32)[None, :, None]
+    cells, _ = heatmap_peaks(jnp.asarray(np.maximum(heat, ramp)), (h, w), k)
+    assert np.asarray(cells)[0].tolist() == [1 * w + 1, 3 * w + 4, 1 * w + 2]
+
+
+def test_heatmap_queries_sit_at_the_peaks_and_gradients_reach_the_bev():
+    from bevjax.nn.heads import DetectionHead, HeatmapQueries
+
+    h, w, c, q = 6, 6, 16, 4
+    head = DetectionHead(
+        num_queries=q,
+        embed_dims=c,
+        num_heads=2,
+        ffn_dims=32,
+        num_decoder_layers=1,
+        num_classes=3,
+        query_init="heatmap",
+    )
+    rng = np.random.default_rng(0)
+    bev = jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32)
+    heat = np.full((2, h * w, 3), -4.0, np.float32)
+    peaks = [[7, 20, 33, 11], [0, 14, 27, 35]]  # flat cells, no two adjacent
+    for b, cells in enumerate(peaks):
+        for rank, cell in enumerate(cells):
+            heat[b, cell, rank % 3] = 5.0 - rank
+    variables = head.init(jax.random.key(0), bev, (h, w), True, jnp.asarray(heat))
+    assert "query_embedding" not in variables["params"]  # no learned table in this mode
+
+    # The placement, through the query module with the head's own parameters.
+    module = HeatmapQueries(num_queries=q, embed_dims=c, num_classes=3)
+    params = {"params": variables["params"]["heatmap_queries"]}
+    _, _, reference, _ = module.apply(params, bev, jnp.asarray(heat), (h, w))
+    for b, cells in enumerate(peaks):
+        rows, cols = np.divmod(np.asarray(cells), w)
+        np.testing.assert_allclose(np.asarray(reference)[b, :, 0], (cols + 0.5) / w, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(reference)[b, :, 1], (rows + 0.5) / h, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(reference)[..., 2], 0.5)  # z prior at init
+
+    def loss(bev):
+        logits, code = head.apply(variables, bev, (h, w), True, jnp.asarray(heat))
+        return jnp.sum(logits**2) + jnp.sum(code**2)
+
+    grad = np.asarray(jax.grad(loss)(bev))
+    assert np.all(np.isfinite(grad))
+    assert np.abs(grad[0, peaks[0]]).sum() > 0  # the content read at the peaks trains
+
+
+def test_heatmap_queries_start_from_the_dense_velocity_at_their_peak():
+    """With a dense velocity, each query's velocity is that of its peak cell plus the
+    regression: shifting the dense velocity field by a constant shifts every output
+    velocity by it, and nothing else."""
+    from bevjax.nn.heads import DetectionHead
+
+    h, w, c = 5, 5, 8
+    head = DetectionHead(
+        num_queries=3, embed_dims=c, num_heads=2, ffn_dims=16, num_decoder_layers=2,
+        num_classes=2, query_init="heatmap",
+    )  # fmt: skip
+    rng = np.random.default_rng(1)
+    bev = jnp.asarray(rng.normal(size=(1, h * w, c)), jnp.float32)
+    heat = jnp.asarray(rng.normal(size=(1, h * w, 2)), jnp.float32)
+    velocity = jnp.asarray(rng.normal(size=(1, h * w, 2)), jnp.float32)
+    variables = head.init(jax.random.key(0), bev, (h, w), True, heat, velocity)
+    _, code = head.apply(variables, bev, (h, w), True, heat, velocity)
+    _, shifted = head.apply(
+        variables, bev, (h, w), True, heat, velocity + jnp.array([[[2.0, -1.0]]])
+    )
+    np.testing.assert_allclose(
+        shifted[..., 8:10] - code[..., 8:10],
+        np.broadcast_to([2.0, -1.0], code[..., 8:10].shape),
+        atol=1e-5,
+    )
+    np.testing.assert_allclose(shifted[..., :8], code[..., :8], atol=1e-6)

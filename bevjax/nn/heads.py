@@ -7,6 +7,12 @@ the rest the content. The initial reference point is sigmoid(Linear(C -> 3)(posi
 Each decoder layer (self-attention -> LN -> deformable cross-attention on the BEV at the
 reference (x, y) -> LN -> FFN -> LN) has its own classification and regression branch;
 after every layer the reference is refined in logit space and stop-gradiented.
+
+`query_init='heatmap'` (not in the paper; a training aid for small budgets, like the
+auxiliary heatmap head it needs) replaces the table by queries placed at the top-Q peaks
+of that head's centre heatmap (two-stage Deformable DETR / CenterFormer style): the
+reference starts at the peak cell, the content is the BEV feature there plus an
+embedding of the peak's class, the positional part an MLP of the reference.
 """
 
 from __future__ import annotations
@@ -107,12 +113,78 @@ class RegressionBranch(nn.Module, kw_only=True):
         return nn.Dense(self.code_size, dtype=self.dtype, name="code")(x)
 
 
+def heatmap_peaks(
+    heatmap: jax.Array, bev_hw: tuple[int, int], k: int
+) -> tuple[jax.Array, jax.Array]:
+    """The `k` best local maxima of a centre heatmap, best first.
+
+    heatmap [B, H*W, classes] logits (flat index = row * W + col) -> (cells [B, k] int32
+    flat indices, labels [B, k] int32 the peak's class). A cell is a peak where its best
+    class score is the maximum of its 3x3 neighbourhood (CenterPoint's max-pool NMS); when
+    a map has fewer than `k` peaks the rest are its best other cells. No gradient.
+    """
+    height, width = bev_hw
+    heatmap = jax.lax.stop_gradient(heatmap.astype(jnp.float32))
+    best = jnp.max(heatmap, axis=-1)  # [B, H*W]
+    labels = jnp.argmax(heatmap, axis=-1).astype(jnp.int32)
+    grid = best.reshape(-1, height, width)
+    pooled = jax.lax.reduce_window(grid, -jnp.inf, jax.lax.max, (1, 3, 3), (1, 1, 1), "SAME")
+    is_peak = (grid >= pooled).reshape(best.shape)
+    # Non-peaks rank after every peak (logits are far above -1e4), in their own order.
+    rank = jnp.where(is_peak, best, best - 1e4)
+    _, cells = jax.lax.top_k(rank, k)
+    return cells.astype(jnp.int32), jnp.take_along_axis(labels, cells, axis=1)
+
+
+class HeatmapQueries(nn.Module, kw_only=True):
+    """Object queries at heatmap peaks: bev [B, H*W, C], heatmap [B, H*W, classes] ->
+    (query [B, Q, C], query_pos [B, Q, C], reference [B, Q, 3] in [0, 1], cells [B, Q]
+    the peaks' flat BEV indices).
+
+    reference (x, y) is the peak cell's centre; z is sigmoid of a learned per-class value
+    (0.5, the middle of the z range, at initialisation). The content is a projection of
+    the BEV feature at the peak (normalised) plus a learned embedding of the peak's class;
+    the positional part is an MLP of the reference (x, y).
+    """
+
+    num_queries: int = 900
+    embed_dims: int = 256
+    num_classes: int = 10
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, bev: jax.Array, heatmap: jax.Array, bev_hw: tuple[int, int]):
+        height, width = bev_hw
+        c = self.embed_dims
+        cells, labels = heatmap_peaks(heatmap, bev_hw, self.num_queries)  # [B, Q]
+        row = (cells // width).astype(jnp.float32)
+        col = (cells % width).astype(jnp.float32)
+        xy = jnp.stack([(col + 0.5) / width, (row + 0.5) / height], -1)
+        z_logit = nn.Embed(self.num_classes, 1, embedding_init=nn.initializers.zeros, name="z")
+        reference = jnp.concatenate([xy, jax.nn.sigmoid(z_logit(labels))], -1)
+
+        feature = jnp.take_along_axis(bev, cells[..., None], axis=1).astype(self.dtype)
+        content = layer_norm("content_norm", self.dtype)(
+            nn.Dense(c, dtype=self.dtype, name="content")(feature)
+        )
+        query = content + nn.Embed(self.num_classes, c, name="class_embedding")(labels).astype(
+            self.dtype
+        )
+        pos = nn.relu(nn.Dense(c, dtype=self.dtype, name="pos0")(2.0 * xy - 1.0))
+        query_pos = nn.Dense(c, dtype=self.dtype, name="pos1")(pos)
+        return query, query_pos, reference, cells
+
+
 class DetectionHead(nn.Module, kw_only=True):
     """bev [B, H*W, C] -> cls_logits [L, B, Q, classes], box_code [L, B, Q, 10] (float32).
 
     box_code holds the SPEC 3 code with centres (cx, cy, cz) in metres: sigmoid of
     (regression + logit(reference)) scaled to `pc_range`; sizes are log sizes; velocities
-    per second as regressed.
+    per second as regressed. With `query_init='heatmap'` the queries come from the peaks
+    of `heatmap` [B, H*W, classes] (`HeatmapQueries`) instead of the learned table, and
+    where the heatmap head also gives `velocity` [B, H*W, 2] (m/s), each query's velocity
+    is the dense velocity at its peak plus what its regression branch adds (CenterPoint's
+    velocity, refined by the decoder).
     """
 
     num_queries: int = 900
@@ -124,22 +196,46 @@ class DetectionHead(nn.Module, kw_only=True):
     num_classes: int = 10
     pc_range: Sequence[float] = constants.PC_RANGE
     dropout: float = 0.1
+    query_init: str = "learned"  # 'learned' (the paper's table) | 'heatmap'
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, bev: jax.Array, bev_hw: tuple[int, int], deterministic: bool = True):
+    def __call__(
+        self,
+        bev: jax.Array,
+        bev_hw: tuple[int, int],
+        deterministic: bool = True,
+        heatmap: jax.Array | None = None,
+        velocity: jax.Array | None = None,
+    ):
         batch = bev.shape[0]
         c, q = self.embed_dims, self.num_queries
-        table = self.param("query_embedding", nn.initializers.normal(1.0), (q, 2 * c))
-        query_pos = jnp.broadcast_to(table[None, :, :c], (batch, q, c)).astype(self.dtype)
-        query = jnp.broadcast_to(table[None, :, c:], (batch, q, c)).astype(self.dtype)
-        reference = nn.Dense(
-            3,
-            kernel_init=nn.initializers.xavier_uniform(),
-            bias_init=nn.initializers.zeros,
-            name="reference_points",
-        )(table[:, :c])
-        reference = jnp.broadcast_to(jax.nn.sigmoid(reference)[None], (batch, q, 3))
+        velocity_prior = None
+        if self.query_init == "heatmap":
+            if heatmap is None:
+                raise ValueError("DetectionHead(query_init='heatmap') needs the heatmap logits")
+            query, query_pos, reference, cells = HeatmapQueries(
+                num_queries=q,
+                embed_dims=c,
+                num_classes=self.num_classes,
+                dtype=self.dtype,
+                name="heatmap_queries",
+            )(bev, heatmap, bev_hw)
+            if velocity is not None:
+                velocity_prior = jnp.take_along_axis(
+                    velocity.astype(jnp.float32), cells[..., None], axis=1
+                )  # [B, Q, 2]
+        else:
+            table = self.param("query_embedding", nn.initializers.normal(1.0), (q, 2 * c))
+            query_pos = jnp.broadcast_to(table[None, :, :c], (batch, q, c)).astype(self.dtype)
+            query = jnp.broadcast_to(table[None, :, c:], (batch, q, c)).astype(self.dtype)
+            reference = nn.Dense(
+                3,
+                kernel_init=nn.initializers.xavier_uniform(),
+                bias_init=nn.initializers.zeros,
+                name="reference_points",
+            )(table[:, :c])
+            reference = jnp.broadcast_to(jax.nn.sigmoid(reference)[None], (batch, q, 3))
 
         lo = jnp.asarray(self.pc_range[:3], jnp.float32)
         extent = jnp.asarray(self.pc_range[3:], jnp.float32) - lo
@@ -168,8 +264,9 @@ class DetectionHead(nn.Module, kw_only=True):
             centre_logit = jnp.stack([code[..., 0], code[..., 1], code[..., 4]], -1)
             centre = jax.nn.sigmoid(centre_logit + inverse_sigmoid(reference))  # [B, Q, 3]
             metres = centre * extent[None, None, :] + lo[None, None, :]
+            speed = code[..., 8:10] if velocity_prior is None else code[..., 8:10] + velocity_prior
             code = jnp.concatenate(
-                [metres[..., :2], code[..., 2:4], metres[..., 2:3], code[..., 5:]], axis=-1
+                [metres[..., :2], code[..., 2:4], metres[..., 2:3], code[..., 5:8], speed], axis=-1
             )
             all_logits.append(logits.astype(jnp.float32))
             all_codes.append(code)
