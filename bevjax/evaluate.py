@@ -170,11 +170,15 @@ def evaluate_checkpoint(
     blank: bool = False,
     noise_level: float = 0.0,
     noise_seed: int = 0,
+    *,
+    history: bool = True,
+    zero_velocity: bool = False,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Stream the held-out frames of `config.data` through the checkpoint's model (the
     history state carried frame to frame) and score them; `blank` feeds grey images
     instead (`blank_images`); `noise_level` > 0 perturbs every frame's extrinsics
-    (`robustness.perturb_frame`, numpy Generator seeded by `noise_seed`).
+    (`robustness.perturb_frame`, numpy Generator seeded by `noise_seed`); `history` and
+    `zero_velocity` are the controls of `evaluate_detections`.
 
     Returns (metrics, extra): extra holds the restored step and the detections in the
     result format.
@@ -189,8 +193,12 @@ def evaluate_checkpoint(
     if noise_level:
         rng = np.random.default_rng(noise_seed)
         frames = (robustness.perturb_frame(f, float(noise_level), rng) for f in frames)
-    metrics, results, _ = evaluate_detections(config, variables, frames)
+    metrics, results, _ = evaluate_detections(
+        config, variables, frames, history=history, zero_velocity=zero_velocity
+    )
     extra = {"checkpoint_step": step, "results": results, "blank_images": blank}
+    if not history or zero_velocity:
+        extra["controls"] = {"history": history, "zero_velocity": zero_velocity}
     if noise_level:
         extra["extrinsics_noise"] = {"level": float(noise_level), "seed": noise_seed}
     return metrics, extra

@@ -49,6 +49,12 @@ flags.DEFINE_list(
     "extrinsics_noise", [], "With --checkpoint: also evaluate at these noise levels (1,2,3,4)."
 )
 flags.DEFINE_integer("noise_seed", 0, "Seed of the extrinsics noise.")
+flags.DEFINE_bool(
+    "history", True, "With --checkpoint: carry the BEV state frame to frame (False: zeroed)."
+)
+flags.DEFINE_bool(
+    "zero_velocity", False, "With --checkpoint: score the detections with vx = vy = 0."
+)
 FLAGS = flags.FLAGS
 
 
@@ -62,15 +68,16 @@ def main(argv):
     if FLAGS.checkpoint:
         if FLAGS.config is None:
             raise app.UsageError("--checkpoint needs --config FILE.py:PRESET (the model and data)")
+        controls = {"history": FLAGS.history, "zero_velocity": FLAGS.zero_velocity}
         metrics, extra = evaluate_lib.evaluate_checkpoint(
-            FLAGS.checkpoint, FLAGS.config, split, FLAGS.blank_images
+            FLAGS.checkpoint, FLAGS.config, split, FLAGS.blank_images, **controls
         )
         results = extra.pop("results")
         noisy = {}
         for level in FLAGS.extrinsics_noise:
             level_metrics, _ = evaluate_lib.evaluate_checkpoint(
                 FLAGS.checkpoint, FLAGS.config, split, FLAGS.blank_images, float(level),
-                FLAGS.noise_seed,
+                FLAGS.noise_seed, **controls,
             )  # fmt: skip
             noisy[level] = {k: float(level_metrics[k]) for k in ("NDS", "mAP")}
         if noisy:
@@ -80,6 +87,8 @@ def main(argv):
             raise app.UsageError("--extrinsics_noise needs --checkpoint (it changes the inputs)")
         if FLAGS.blank_images:
             raise app.UsageError("--blank_images needs --checkpoint (it changes the inputs)")
+        if not FLAGS.history or FLAGS.zero_velocity:
+            raise app.UsageError("--nohistory / --zero_velocity need --checkpoint")
         if not FLAGS.gt:
             raise app.UsageError("--gt is required (nuScenes root or GT json)")
         metrics, extra = evaluate_lib.evaluate_result_file(
