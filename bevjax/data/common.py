@@ -401,3 +401,74 @@ def can_bus_in_layout(
     if check_can_bus_layout(layout) == "relative":
         return can_bus_vectors(bev2global, timestamps, scene_ids)
     return reference_can_bus_vectors(ego_translations, ego_quaternions_wxyz)
+
+
+# ------------------------------------------------------------- BEV rasters
+# One rasteriser for every source's BEV masks (`gt_seg [5, H, W] uint8`, SEG_CLASSES
+# order): the synthetic world's and the nuScenes map expansion's. Pixel (col, row) =
+# (x, y) of the BEV frame: cell (row, col) covers x = x_min + (col + 0.5) * cell_w,
+# y = y_min + (row + 0.5) * cell_h, as `geometry.bev_cell_centres` (SPEC 2: flat index
+# row * W + col, x_norm = (col + 0.5) / W, y_norm = (row + 0.5) / H). opencv draws at
+# fixed-point vertices with SUBPIXEL_BITS fraction bits (1/16 of a cell), so shapes
+# land sub-pixel exact rather than snapped to cell corners.
+SUBPIXEL_BITS = 4
+
+
+def bev_pixel_mapper(bev2global: np.ndarray, bev_hw: tuple[int, int], pc_range):
+    """The map world (x, y) `[..., 2]` -> continuous BEV pixel (col, row) `[..., 2]`
+    float64 of the grid `bev_hw` = (H, W) over `pc_range` in the BEV frame of
+    `bev2global [4, 4]` (cell centres at integer pixels; z is ignored)."""
+    bev_h, bev_w = bev_hw
+    x0, y0, _, x1, y1, _ = pc_range
+    cell_w, cell_h = (x1 - x0) / bev_w, (y1 - y0) / bev_h
+    global2bev = poses.invert_transform(np.asarray(bev2global, np.float64))
+
+    def world_to_px(p):
+        p = np.asarray(p, np.float64)
+        local = p @ global2bev[:2, :2].T + global2bev[:2, 3]
+        return np.stack(
+            [(local[..., 0] - x0) / cell_w - 0.5, (local[..., 1] - y0) / cell_h - 0.5], -1
+        )
+
+    return world_to_px
+
+
+def fixed_point(px: np.ndarray) -> np.ndarray:
+    """Continuous pixel coordinates `[..., 2]` -> opencv fixed-point vertices int32."""
+    return np.round(np.asarray(px) * (1 << SUBPIXEL_BITS)).astype(np.int32)
+
+
+def fill_convex_polygons(canvas: np.ndarray, polygons_px, colour) -> None:
+    """Fill convex polygons (each `[V, 2]` pixel (col, row), e.g. box footprints)."""
+    for poly in polygons_px:
+        cv2.fillConvexPoly(canvas, fixed_point(poly), colour, cv2.LINE_8, SUBPIXEL_BITS)
+
+
+def draw_polylines(canvas: np.ndarray, lines_px, colour, thickness: int) -> None:
+    """Draw open polylines (each `[V, 2]` pixel (col, row)) `thickness` pixels wide."""
+    for line in lines_px:
+        cv2.polylines(
+            canvas, [fixed_point(line)], False, colour, int(thickness), cv2.LINE_8, SUBPIXEL_BITS
+        )
+
+
+def fill_polygons_with_holes(canvas: np.ndarray, polygons_px, colour) -> None:
+    """Fill polygons with holes: each polygon is (exterior `[V, 2]`, [hole `[V_k, 2]`, ...])
+    in pixel (col, row).
+
+    opencv fills every cell a ring touches (its boundary cells included), so the exterior
+    is filled, then the holes with 0: a cell is kept where the exterior touches it and no
+    hole does. A polygon with holes is drawn on a scratch mask that is OR-ed in, so its
+    holes never erase another polygon that covers them.
+    """
+    scratch = None
+    for exterior, holes in polygons_px:
+        holes = [fixed_point(h) for h in holes if len(h) >= 3]
+        if not holes:
+            cv2.fillPoly(canvas, [fixed_point(exterior)], colour, cv2.LINE_8, SUBPIXEL_BITS)
+            continue
+        scratch = np.zeros(canvas.shape[:2], np.uint8) if scratch is None else scratch
+        scratch[:] = 0
+        cv2.fillPoly(scratch, [fixed_point(exterior)], 1, cv2.LINE_8, SUBPIXEL_BITS)
+        cv2.fillPoly(scratch, holes, 0, cv2.LINE_8, SUBPIXEL_BITS)
+        canvas[scratch.astype(bool)] = colour

@@ -46,7 +46,10 @@ from bevjax.constants import PC_RANGE
 from bevjax.data.common import (
     ATTRIBUTE_NAMES,
     CLASS_NAMES,
+    bev_pixel_mapper,
+    draw_polylines,
     encode_jpeg,
+    fill_convex_polygons,
 )
 from bevjax.data.splits import deterministic_split
 
@@ -603,52 +606,27 @@ def _draw_layers(
     colours: dict,
     only: str | None = None,
 ) -> None:
-    """Rasterise the vector map into `canvas` (texture or one BEV mask), sub-pixel exact."""
-    shift = 4
+    """Rasterise the vector map into `canvas` (texture or one BEV mask), sub-pixel exact
+    (the shared rasteriser of `common`)."""
 
-    def pts(poly):
-        return np.round(world_to_px(poly) * (1 << shift)).astype(np.int32)
+    def px(polys):
+        return [world_to_px(p) for p in polys]
 
     def width(m):
         return max(1, int(round(m * px_per_m)))
 
     if only in (None, "road"):
         if only is None:
-            for poly in layers["road"]:
-                cv2.polylines(
-                    canvas,
-                    [pts(poly)],
-                    False,
-                    colours["sidewalk"],
-                    width(2 * (ROAD_HALF_WIDTH + SIDEWALK_WIDTH)),
-                    cv2.LINE_8,
-                    shift,
-                )
-        for poly in layers["road"]:
-            cv2.polylines(
-                canvas,
-                [pts(poly)],
-                False,
-                colours["road"],
-                width(2 * ROAD_HALF_WIDTH),
-                cv2.LINE_8,
-                shift,
-            )
+            width_m = 2 * (ROAD_HALF_WIDTH + SIDEWALK_WIDTH)
+            draw_polylines(canvas, px(layers["road"]), colours["sidewalk"], width(width_m))
+        draw_polylines(canvas, px(layers["road"]), colours["road"], width(2 * ROAD_HALF_WIDTH))
     if only in (None, "lane"):
-        for poly in layers["lanes"]:
-            cv2.polylines(
-                canvas, [pts(poly)], False, colours["marking"], width(0.15), cv2.LINE_8, shift
-            )
-        for poly in layers["centre_lines"]:
-            cv2.polylines(
-                canvas, [pts(poly)], False, colours["centre_line"], width(0.15), cv2.LINE_8, shift
-            )
+        draw_polylines(canvas, px(layers["lanes"]), colours["marking"], width(0.15))
+        draw_polylines(canvas, px(layers["centre_lines"]), colours["centre_line"], width(0.15))
     if only == "ped_crossing":
-        for quad in layers["crossings"]:
-            cv2.fillConvexPoly(canvas, pts(quad), colours["marking"], cv2.LINE_8, shift)
+        fill_convex_polygons(canvas, px(layers["crossings"]), colours["marking"])
     if only is None:
-        for quad in layers["stripes"]:
-            cv2.fillConvexPoly(canvas, pts(quad), colours["marking"], cv2.LINE_8, shift)
+        fill_convex_polygons(canvas, px(layers["stripes"]), colours["marking"])
 
 
 def _make_texture(road: Road, ego_positions: np.ndarray, resolution: float):
@@ -693,15 +671,7 @@ def bev_segmentation(
     bev_h, bev_w = bev_hw
     x0, y0, _, x1, y1, _ = pc_range
     cell_w, cell_h = (x1 - x0) / bev_w, (y1 - y0) / bev_h
-    global2bev = poses.invert_transform(bev2global)
-
-    def world_to_px(p):
-        p = np.asarray(p, np.float64)
-        local = p @ global2bev[:2, :2].T + global2bev[:2, 3]
-        return np.stack(
-            [(local[..., 0] - x0) / cell_w - 0.5, (local[..., 1] - y0) / cell_h - 0.5], -1
-        )
-
+    world_to_px = bev_pixel_mapper(bev2global, bev_hw, pc_range)
     masks = np.zeros((5, bev_h, bev_w), np.uint8)
     ones = {k: 1 for k in ("road", "sidewalk", "marking", "centre_line")}
     px_per_m = 1.0 / min(cell_w, cell_h)
@@ -715,10 +685,10 @@ def bev_segmentation(
             continue
         box = np.r_[centres[k], scene.objects.size[k], yaws[k]]
         corners = poses.bev_corners(box)
-        poly = np.round(world_to_px(corners) * 16).astype(np.int32)
-        cv2.fillConvexPoly(masks[1], poly, 1, cv2.LINE_8, 4)
+        footprint = [world_to_px(corners)]
+        fill_convex_polygons(masks[1], footprint, 1)
         if name == "car":
-            cv2.fillConvexPoly(masks[0], poly, 1, cv2.LINE_8, 4)
+            fill_convex_polygons(masks[0], footprint, 1)
     return masks
 
 
