@@ -84,7 +84,7 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.query_init = "learned"
     # Map segmentation head (SPEC 4; paper Table 5): a mask decoder with one query per
     # class of bevjax.constants.SEG_CLASSES, trained where the data has BEV masks
-    # (the synthetic world; nuScenes map rasters are not read yet).
+    # (the synthetic world; nuScenes with its map expansion, config.data.map_root).
     m.seg_head = False
     m.seg_classes = 5
     m.seg_layers = 2 if preset == "nano" else 6  # Panoptic SegFormer's mask decoder: 6
@@ -134,6 +134,14 @@ def _data_config(preset: str) -> ml_collections.ConfigDict:
     d.version = "v1.0-trainval"  # nuScenes table version ('nuscenes' source)
     d.bev_frame = "lidar"  # 'lidar' (reference frame, nuScenes LIDAR_TOP) or 'ego'
     d.allow_truncated = False  # MCAP: keep the intact frames before a truncation
+    # nuScenes expansions ('nuscenes' source). The map (maps/expansion/<location>.json,
+    # v1.3) under map_root ('' = root) gives gt_seg when model.seg_head is on; the CAN bus
+    # (<scene>_pose.json) under can_bus_root ('' = <root>/can_bus) fills can_bus[7:16].
+    d.map_root = ""
+    d.can_bus_root = ""
+    # can_bus[7:16] from the first pose message after the sample (the official converter's
+    # pick, for imported checkpoints) instead of the last one at or before it.
+    d.can_bus_reference_pick = False
     # Every camera is resized to resize_hw, then padded (or cropped) to image_hw (SPEC 1:
     # tiny 0.5 scale 450x800 -> 480x800; small 0.8 -> 720x1280 -> 736x1280; base 928x1600;
     # nano 0.14 -> 126x224 -> 128x224). image_hw must equal model.image_hw.
@@ -613,6 +621,7 @@ def apply_reference_switches(
     d.bev_frame = "lidar"
     d.clip_sampling = "reference"
     d.flip_prob = 0.0
+    d.can_bus_reference_pick = True
     return config
 
 

@@ -17,6 +17,8 @@ The switches, each a plain config field that bevjax's own defaults leave off:
   world-frame translation delta, yaw delta in degrees; `model.reference_can_bus`).
 - data.bev_frame 'lidar' (the official shift formula assumes the LIDAR_TOP axes),
   data.clip_sampling 'reference', model.sca_capacity 0 (no SCA hit is ever dropped).
+- data.can_bus_reference_pick: can_bus[7:16] from the first CAN-bus pose message after
+  the sample, as the official converter's `_get_can_bus_info` reads them.
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ from typing import Any
 
 import ml_collections
 
+from bevjax.constants import PC_RANGE
 from bevjax.data.common import (
     ATTRIBUTE_NAMES,
     CAMERA_NAMES,
@@ -63,9 +64,10 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     'mcap': `McapSource` over `root` (a file or a directory of per-scene files); the split
     selects files by scene name through `root/splits.json` when it exists.
     With `config.model.seg_head` the synthetic frames also carry `gt_seg [5, H, W]` BEV
-    masks on the model's grid (`synthetic.SegmentationSource`); other sources have none
-    (nuScenes map rasters are not read yet), so a seg model trains only on the synthetic
-    world but evaluates / predicts anywhere (without IoU).
+    masks on the model's grid (`synthetic.SegmentationSource`), and so do the nuScenes
+    frames, from the map expansion under `config.data.map_root` (default root); MCAP
+    frames have none (they evaluate / predict without IoU). 'nuscenes' also reads the
+    CAN-bus expansion under `config.data.can_bus_root` (default `<root>/can_bus`).
     Every source fills `can_bus` in the layout `config.model.can_bus_mode` names
     ('relative' | 'reference', default 'relative'; see `common.CAN_BUS_LAYOUTS`).
     """
@@ -115,7 +117,16 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
         from bevjax.data.nuscenes import NuScenesSource
 
         return NuScenesSource(
-            root, data.version, split, bev_frame=data.bev_frame, can_bus_layout=can_bus_layout
+            root,
+            data.version,
+            split,
+            bev_frame=data.bev_frame,
+            can_bus_layout=can_bus_layout,
+            can_bus_root=data.get("can_bus_root", "") or os.path.join(root, "can_bus"),
+            can_bus_reference_pick=bool(data.get("can_bus_reference_pick", False)),
+            seg_hw=tuple(model.bev_hw) if seg_head else None,
+            seg_pc_range=tuple(model.get("pc_range", PC_RANGE)),
+            map_root=data.get("map_root", "") or root,
         )
     from bevjax.data import splits as splits_lib
     from bevjax.data.mcap_io import McapSource

@@ -296,6 +296,8 @@ def can_bus_vectors(
       [10:13] rotation rate: (0, 0, relative yaw / dt) (planar estimate);
       [13:16] velocity: translation delta / dt;
       [16:18] relative yaw (rad, deg): yaw_f - yaw_p wrapped to [-pi, pi).
+    (Slots 7:16 are estimates from the keyframe poses; a source with measurements, the
+    nuScenes CAN-bus expansion, replaces them with those, rotated into the BEV frame.)
     A scene's first frame is all zeros (the acceleration of its second frame too, as there
     is no earlier velocity). Slots 0:7 and 16:18 come from `poses.relative_motion` and
     `poses.matrix_to_quat`, the functions the model runs in its graph to recompute them
@@ -349,9 +351,10 @@ def reference_can_bus_vectors(translations: np.ndarray, quaternions_wxyz: np.nda
       [0:3]   ego2global translation (world frame, metres), as given;
       [3:7]   ego2global rotation quaternion (w, x, y, z), exactly as given (not
               normalised, sign kept);
-      [7:16]  zeros: the official pipeline puts acceleration, rotation rate and velocity
-              of the nuScenes CAN-bus expansion's 'pose' messages here; that expansion is
-              not read yet;
+      [7:16]  zeros here: the official pipeline puts acceleration, rotation rate and
+              velocity of the nuScenes CAN-bus expansion's 'pose' messages (ego frame)
+              here; `nuscenes.NuScenesSource` fills them where it reads the expansion
+              (`can_bus_root`);
       [16]    patch angle in radians: [17] / 180 * pi;
       [17]    patch angle in degrees: the devkit yaw of the quaternion (`poses.quat_to_yaw`)
               in degrees, + 360 where negative, so in [0, 360).

@@ -1,10 +1,23 @@
 """nuScenes tables: a random-access frame source (no devkit needed) and a table writer.
 
 `NuScenesSource(root, version, split=None, bev_frame='lidar' | 'ego',
-can_bus_layout='relative' | 'reference')` reads
-`<root>/<version>/*.json` (SPEC 7) once, precomputes every keyframe's matrices and
+can_bus_layout='relative' | 'reference', can_bus_root=None, seg_hw=None, map_root=None)`
+reads `<root>/<version>/*.json` (SPEC 7) once, precomputes every keyframe's matrices and
 ground truth in the main process, and reads only the six JPEGs in `[i]` (so grain worker
 processes decode images and never need JAX or the tables).
+
+Expansions (optional):
+- CAN bus (`can_bus_root`, the devkit's `<dataroot>/can_bus`): `<scene name>_pose.json`
+  per scene, 50 Hz records {utime (us), pos, orientation, accel, rotation_rate, vel};
+  can_bus[7:16] = accel, rotation_rate, vel of the last message at or before the
+  sample's timestamp (`can_bus_reference_pick`: the official converter's pick, the
+  first message after it; `can_bus_message_index`). The values are the ego frame's; the
+  'relative' layout rotates them into the BEV frame, 'reference' keeps them verbatim. A
+  scene without a pose file gets zeros there (one warning per process).
+- Map (`seg_hw` set; `bevjax.data.nuscenes_map`): `<map_root>/maps/expansion/
+  <log.location>.json` v1.3; frames carry `gt_seg [5, H, W] uint8` (SEG_CLASSES: car =
+  vehicle.car boxes, vehicles = vehicle.* boxes, road, lane, ped_crossing) on the grid
+  `seg_hw` over `seg_pc_range` in the frame's BEV frame, as the synthetic world's.
 
 Frame (DESIGN.md contract plus extras):
   images `[6, H, W, 3] uint8` RGB (original resolution, CAMERA_NAMES order);
@@ -28,11 +41,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Iterator, Sequence
 
 import numpy as np
 
 from bevjax import poses
+from bevjax.constants import PC_RANGE
+from bevjax.data import nuscenes_map
 from bevjax.data import splits as splits_lib
 from bevjax.data.common import (
     ATTRIBUTE_NAMES,
@@ -209,6 +225,14 @@ class NuScenesSource:
       cameras: camera channels, in the order of the frame's camera axis.
       can_bus_layout: 'relative' (bevjax) or 'reference' (the official absolute pose;
         `common.CAN_BUS_LAYOUTS`).
+      can_bus_root: the CAN-bus expansion's directory (`<scene>_pose.json` files; the
+        devkit's `<root>/can_bus`), or None: not read (slots 7:16 then hold the layout's
+        pose estimates, 'relative', or zeros, 'reference').
+      can_bus_reference_pick: take the first pose message after the sample time (the
+        official converter) instead of the last one at or before it.
+      seg_hw: (H, W) of the `gt_seg` masks (the model's `bev_hw`), or None: no masks.
+      seg_pc_range: the range the masks cover (the model's `pc_range`).
+      map_root: the directory holding `maps/expansion/` (default `root`).
     """
 
     def __init__(
@@ -219,6 +243,11 @@ class NuScenesSource:
         bev_frame: str = "lidar",
         cameras: Sequence[str] = CAMERA_NAMES,
         can_bus_layout: str = "relative",
+        can_bus_root: str | None = None,
+        can_bus_reference_pick: bool = False,
+        seg_hw: tuple[int, int] | None = None,
+        seg_pc_range: Sequence[float] = PC_RANGE,
+        map_root: str | None = None,
     ):
         if bev_frame not in ("lidar", "ego"):
             raise ValueError(f"bev_frame must be 'lidar' or 'ego', got {bev_frame!r}")
@@ -228,10 +257,26 @@ class NuScenesSource:
         self.split = split
         self.bev_frame = bev_frame
         self.cameras = tuple(cameras)
+        self.seg_hw = None if seg_hw is None else (int(seg_hw[0]), int(seg_hw[1]))
+        self.seg_pc_range = tuple(float(v) for v in seg_pc_range)
         tables = _Tables(root, version)
-        self._frames = _index_frames(
-            tables, root, version, split, bev_frame, self.cameras, self.can_bus_layout
+        self._frames, self._seg = _index_frames(
+            tables,
+            root,
+            version,
+            split,
+            bev_frame,
+            self.cameras,
+            self.can_bus_layout,
+            can_bus_root=can_bus_root,
+            can_bus_reference_pick=can_bus_reference_pick,
+            with_seg=self.seg_hw is not None,
         )
+        # The map of every location the frames visit, read (and checked) once, here.
+        self._maps = {
+            location: nuscenes_map.load_map_expansion(map_root or root, location)
+            for location in sorted({seg["location"] for seg in self._seg or ()})
+        }
         self.scene_ids = np.asarray([f["scene_id"] for f in self._frames], np.int32)
         self.timestamps = np.asarray([f["timestamp"] for f in self._frames], np.float64)
         self.sample_tokens = [f["sample_token"] for f in self._frames]
@@ -251,7 +296,30 @@ class NuScenesSource:
         ]
         frame = {k: v for k, v in meta.items() if k not in ("image_paths", "image_hw")}
         frame["images"] = np.stack(images)
+        if self._seg is not None:
+            frame["gt_seg"] = self.seg_masks_on_grid(index, self.seg_hw, self.seg_pc_range)
         return frame
+
+    def seg_masks_on_grid(
+        self,
+        index: int,
+        bev_hw: tuple[int, int],
+        pc_range: Sequence[float],
+        frame: str = "bev",
+    ) -> np.ndarray:
+        """`[5, H, W] uint8` masks (SEG_CLASSES) of frame `index` on an explicit grid:
+        `bev_hw` cells over `pc_range` of the frame's BEV frame ('bev', what `gt_seg` is)
+        or of its ego frame at the LiDAR time ('ego': the LSS evaluation setting,
+        `nuscenes_map.LSS_BEV_HW` / `LSS_PC_RANGE`). Needs a source made with `seg_hw`."""
+        if self._seg is None:
+            raise ValueError("seg_masks_on_grid needs a NuScenesSource made with seg_hw")
+        if frame not in ("bev", "ego"):
+            raise ValueError(f"frame must be 'bev' or 'ego', got {frame!r}")
+        seg = self._seg[index]
+        pose = self._frames[index]["bev2global"] if frame == "bev" else seg["ego2global"]
+        return nuscenes_map.segmentation_masks(
+            self._maps[seg["location"]], seg["footprints"], seg["is_car"], pose, bev_hw, pc_range
+        )
 
 
 def _index_frames(
@@ -262,10 +330,17 @@ def _index_frames(
     bev_frame: str,
     cameras: tuple[str, ...],
     can_bus_layout: str,
-) -> list[dict]:
-    """The frames of the chosen scenes (scenes by name, samples along `sample.next`).
+    *,
+    can_bus_root: str | None = None,
+    can_bus_reference_pick: bool = False,
+    with_seg: bool = False,
+) -> tuple[list[dict], list[dict] | None]:
+    """The frames of the chosen scenes (scenes by name, samples along `sample.next`), and
+    with `with_seg` what each frame's `gt_seg` needs (else None): {'location' (of the
+    scene's log), 'footprints' `[V, 4, 2]` global and 'is_car' `[V]` of its vehicle.*
+    boxes, 'ego2global' `[4, 4]` (the LIDAR_TOP keyframe's ego pose)}.
 
-    Each is the module docstring's frame without `images`, plus `image_paths` and
+    Each frame is the module docstring's frame without `images`, plus `image_paths` and
     `image_hw` (what `NuScenesSource[i]` reads, in a worker).
     """
     all_scenes = sorted(tables.rows["scene"], key=lambda s: s["name"])
@@ -274,13 +349,22 @@ def _index_frames(
     lookups = _Lookups(tables)
     frames: list[dict] = []
     ego_quaternions: list[list[float]] = []  # (w, x, y, z) of each frame's LIDAR_TOP ego_pose
+    scene_names: list[str] = []  # of each frame
+    sample_us: list[float] = []  # each frame's sample.timestamp (microseconds)
+    seg: list[dict] | None = [] if with_seg else None
     for scene in all_scenes:
         if scene["name"] not in chosen:
             continue
         scene_start = None
+        location = _scene_location(tables, scene) if with_seg else None
         for token, sample in _scene_samples(tables, scene):
-            t_sample = 1e-6 * tables.numbers("sample", [sample], "timestamp", ())[0]
+            time_us = tables.numbers("sample", [sample], "timestamp", ())[0]
+            t_sample = 1e-6 * time_us
             scene_start = t_sample if scene_start is None else scene_start
+            scene_names.append(scene["name"])
+            sample_us.append(time_us)
+            if seg is not None:
+                seg.append({"location": location, **lookups.vehicle_footprints(token)})
             frame, ego_quaternion = _keyframe(
                 lookups,
                 token,
@@ -292,6 +376,10 @@ def _index_frames(
             )
             frames.append(frame)
             ego_quaternions.append(ego_quaternion)
+            if seg is not None:
+                seg[-1]["ego2global"] = poses.make_transform(
+                    poses.quat_to_matrix(np.asarray(ego_quaternion)), frame["ego_translation"]
+                )
     if frames:
         can_bus = can_bus_in_layout(
             can_bus_layout,
@@ -301,9 +389,134 @@ def _index_frames(
             ego_translations=np.stack([f["ego_translation"] for f in frames]),
             ego_quaternions_wxyz=np.asarray(ego_quaternions, np.float64).reshape(-1, 4),
         )
+        if can_bus_root is not None:
+            ego2global = poses.make_transform(
+                poses.quat_to_matrix(np.asarray(ego_quaternions, np.float64)),
+                np.stack([f["ego_translation"] for f in frames]),
+            )
+            motion = can_bus_expansion(
+                can_bus_root, scene_names, np.asarray(sample_us), can_bus_reference_pick
+            )
+            if can_bus_layout == "relative":  # ego-frame vectors -> the BEV frame
+                bev2global = np.stack([f["bev2global"] for f in frames])
+                ego2bev = np.einsum("fji,fjk->fik", bev2global[:, :3, :3], ego2global[:, :3, :3])
+                motion = np.einsum("fij,fkj->fki", ego2bev, motion.reshape(-1, 3, 3))
+            can_bus[:, 7:16] = motion.reshape(-1, 9)
         for f, c in zip(frames, can_bus, strict=True):
             f["can_bus"] = c
-    return frames
+    return frames, seg
+
+
+def _scene_location(tables: _Tables, scene: dict) -> str:
+    """The `log.location` of `scene` (the map expansion's file name)."""
+    log = tables.get(
+        "log", tables.field("scene", scene, "log_token"), referrer=f"scene {scene['token']}"
+    )
+    location = tables.field("log", log, "location")
+    if not isinstance(location, str) or not location:
+        raise DataFormatError(
+            f"{tables.path('log')}: record {log['token']!r} has location={location!r}, "
+            "expected a map name such as 'boston-seaport'"
+        )
+    return location
+
+
+# ------------------------------------------------------------------ CAN-bus expansion
+# The devkit's `can_blacklist`: scenes of trainval without CAN-bus data (treated as missing).
+CAN_BUS_BLACKLIST = frozenset(
+    (161, 162, 163, 164, 165, 166, 167, 168, 170, 171, 172, 173, 174, 175, 176)
+    + (309, 310, 311, 312, 313, 314)
+)
+CAN_BUS_FIELDS = ("accel", "rotation_rate", "vel")  # can_bus[7:10], [10:13], [13:16]
+_warned_missing_can_bus = False  # one warning per process
+
+
+def can_bus_pose_path(can_bus_root: str, scene_name: str) -> str:
+    """`<can_bus_root>/<scene name>_pose.json` (the devkit's `get_messages` naming)."""
+    return os.path.join(can_bus_root, f"{scene_name}_pose.json")
+
+
+def read_can_bus_poses(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """The 'pose' messages of one scene: (utime `[P] float64` microseconds, values
+    `[P, 9] float64` = accel, rotation_rate, vel, ego frame), in file order.
+
+    A file that is not a JSON list of records with a number utime and three numbers per
+    field raises `DataFormatError` naming the file, the record and the field.
+    """
+    records = read_json(path, list, "a JSON list of CAN-bus pose messages")
+    utime = np.zeros(len(records))
+    values = np.zeros((len(records), 9))
+    for i, record in enumerate(records):
+        if not isinstance(record, dict):
+            raise DataFormatError(
+                f"{path}: message {i} is a {type(record).__name__}, not an object"
+            )
+        for key, width in (("utime", ()), *((k, (3,)) for k in CAN_BUS_FIELDS)):
+            if key not in record:
+                raise DataFormatError(f"{path}: message {i} has no field {key!r}")
+            if not _is_numbers(record[key], width, nonzero=False):
+                expected = "a finite number" if key == "utime" else "3 finite numbers"
+                raise DataFormatError(
+                    f"{path}: message {i} has {key}={record[key]!r}, expected {expected}"
+                )
+        utime[i] = record["utime"]
+        values[i] = np.concatenate([np.asarray(record[k], np.float64) for k in CAN_BUS_FIELDS])
+    return utime, values
+
+
+def can_bus_message_index(utime: np.ndarray, sample_us: float, reference_pick: bool) -> int:
+    """Which pose message (index into `utime [P]`, file order, P >= 1) a sample takes.
+
+    bevjax: the last message at or before the sample (the latest measurement; the earliest
+    message where every message is later). `reference_pick`: what the official converter
+    (`_get_can_bus_info`) takes for [7:16]: it walks the messages in file order to the
+    first with utime > sample time and reads the values of that loop variable rather than
+    of the last earlier message it kept (the last message where none is later).
+    """
+    later = np.flatnonzero(utime > sample_us)
+    if reference_pick:
+        return int(later[0]) if len(later) else len(utime) - 1
+    at_or_before = np.flatnonzero(utime <= sample_us)
+    if not len(at_or_before):
+        return int(np.argmin(utime))
+    return int(at_or_before[np.argmax(utime[at_or_before])])  # the latest (ties: first)
+
+
+def can_bus_expansion(
+    can_bus_root: str, scene_names: Sequence[str], sample_us: np.ndarray, reference_pick: bool
+) -> np.ndarray:
+    """can_bus[7:16] `[F, 9] float64` (ego frame) of frames of `scene_names [F]` at
+    `sample_us [F]`; zeros for scenes without a pose file (or with no messages, or on the
+    devkit's blacklist), with one warning per process that counts them."""
+    out = np.zeros((len(scene_names), 9))
+    missing = []
+    cache: dict[str, tuple[np.ndarray, np.ndarray] | None] = {}
+    for f, name in enumerate(scene_names):
+        if name not in cache:
+            path = can_bus_pose_path(can_bus_root, name)
+            blacklisted = name.startswith("scene-") and name[6:].isdigit()
+            blacklisted = blacklisted and int(name[6:]) in CAN_BUS_BLACKLIST
+            cache[name] = (
+                None if blacklisted or not os.path.isfile(path) else read_can_bus_poses(path)
+            )
+            if cache[name] is not None and not len(cache[name][0]):
+                cache[name] = None
+            if cache[name] is None:
+                missing.append(name)
+        if cache[name] is not None:
+            utime, values = cache[name]
+            out[f] = values[can_bus_message_index(utime, float(sample_us[f]), reference_pick)]
+    global _warned_missing_can_bus
+    if missing and not _warned_missing_can_bus:
+        _warned_missing_can_bus = True
+        warnings.warn(
+            f"{len(missing)} of {len(cache)} scenes have no CAN-bus pose messages under "
+            f"{can_bus_root} (e.g. {can_bus_pose_path(can_bus_root, missing[0])}): their "
+            "can_bus[7:16] (acceleration, rotation rate, velocity) are zeros",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return out
 
 
 def _chosen_scene_names(
@@ -367,6 +580,30 @@ class _Lookups:
             det = CATEGORY_TO_DETECTION.get(cat["name"])
             self.label_of_instance[inst["token"]] = -1 if det is None else CLASS_NAMES.index(det)
         self._sensor_pose: dict[str, np.ndarray] = {}  # calibrated_sensor token -> [4, 4]
+
+    def vehicle_footprints(self, token: str) -> dict:
+        """{'footprints' `[V, 4, 2]` global, 'is_car' `[V]` bool} of sample `token`'s
+        vehicle.* boxes (any vehicle category, detection class or not)."""
+        anns, cars = [], []
+        for a in self.annotations.get(token, []):
+            inst = self.tables.get(
+                "instance", a["instance_token"], referrer=f"sample_annotation {a['token']}"
+            )
+            cat = self.tables.get(
+                "category", inst["category_token"], referrer=f"instance {inst['token']}"
+            )["name"]
+            if cat.startswith("vehicle."):
+                anns.append(a)
+                cars.append(cat == "vehicle.car")
+        numbers = self.tables.numbers
+        return {
+            "footprints": nuscenes_map.box_footprints(
+                numbers("sample_annotation", anns, "translation", (3,)),
+                numbers("sample_annotation", anns, "size", (3,)),
+                numbers("sample_annotation", anns, "rotation", (4,)),
+            ),
+            "is_car": np.asarray(cars, bool),
+        }
 
     def sample_time(self, token: str, referrer: str) -> float:
         """Seconds (the sample record's microseconds)."""
