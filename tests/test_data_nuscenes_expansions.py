@@ -213,6 +213,14 @@ def test_source_gt_seg_matches_the_synthetic_world(nus_root, small_synthetic_dat
         assert seg[1].any() and seg[0].any()
         np.testing.assert_array_equal(seg[:2, near], world[:2, near])
         assert seg[4].all() and not seg[2].any() and not seg[3].any()
+    # The LSS setting rasterises in the ego frame, whatever the BEV frame of the source.
+    lidar = NuScenesSource(nus_root, VERSION, bev_frame="lidar", seg_hw=hw, map_root=map_root)
+    lss = (nuscenes_map.LSS_BEV_HW, nuscenes_map.LSS_PC_RANGE)
+    ego_lss = source.seg_masks_on_grid(1, *lss, frame="ego")
+    assert ego_lss.shape == (5, 200, 200) and ego_lss[1].any()
+    np.testing.assert_array_equal(ego_lss, source.seg_masks_on_grid(1, *lss))  # ego = BEV
+    np.testing.assert_array_equal(lidar.seg_masks_on_grid(1, *lss, frame="ego"), ego_lss)
+    assert not np.array_equal(lidar.seg_masks_on_grid(1, *lss), ego_lss)
     with pytest.raises(DataFormatError, match="missing nuScenes map expansion .* 'synthetic-city'"):
         NuScenesSource(nus_root, VERSION, seg_hw=hw)  # map_root defaults to root: none there
 

@@ -179,13 +179,16 @@ class _MapReader:
 
     def vertices(self, tokens, referrer: str) -> np.ndarray:
         """`[V, 2]` global (x, y) of node `tokens`."""
-        try:
-            return np.asarray([self.xy[t] for t in tokens], np.float64).reshape(-1, 2)
-        except (KeyError, TypeError):
-            bad = next((t for t in tokens if t not in self.xy), tokens)
+        if not isinstance(tokens, list):
+            raise DataFormatError(
+                f"{self.path}: {referrer} has node tokens {tokens!r}, expected a list"
+            )
+        bad = next((t for t in tokens if not isinstance(t, str) or t not in self.xy), None)
+        if bad is not None:
             raise DataFormatError(
                 f"{self.path}: no node with token {bad!r} (referenced by {referrer})"
-            ) from None
+            )
+        return np.asarray([self.xy[t] for t in tokens], np.float64).reshape(-1, 2)
 
     def line(self, token: str, referrer: str) -> np.ndarray:
         record = self.get("line", token, referrer)
