@@ -1,4 +1,5 @@
-"""Image backbones: ResNet-18/50/101 (pytorch and caffe style) and a small CNN for tests.
+"""Image backbones: ResNet-18/50/101 (pytorch and caffe style), VoVNet-99 (V2-99 eSE, the
+backbone of the paper's test-set entry) and a small CNN for tests.
 
 Layout follows the reference (mmdet ResNet) one to one so a PyTorch checkpoint maps onto the
 parameter tree: `conv1`/`bn1` (the stem), then `layer{s}_{b}` blocks with `conv1..3`,
@@ -14,15 +15,25 @@ by `out_indices` (0-based: 0 = C2 at stride 4, ..., 3 = C5 at stride 32).
 DCNv2 (small/base, stages 3-4) replaces `Bottleneck.conv2` with `ModulatedDeformConv`, which
 samples through the same deformable-attention primitive as the encoder
 (`bevjax.ops.multi_scale_deformable_attention`): no custom kernel, so it runs on TPU.
+
+VoVNet-99 follows DD3D's / DETR3D's `VoVNet('V-99-eSE')` (vovnet-detectron2) one to one:
+`stem_1..3` (3x3 conv-BN-ReLU, 64/2 - 64 - 128/2 channels), then stages 2-5 of one-shot
+aggregation blocks `OSA{stage}_{block}` (5 3x3 conv-BN-ReLU `layers_i`, the concatenation of
+the block input and all 5 outputs -> 1x1 conv-BN-ReLU `concat`, eSE attention `ese`, an
+identity residual from a stage's second block on); a 3x3/2 max-pool with PyTorch's
+`ceil_mode=True` opens stages 3-5. Stage outputs (256/512/768/1024 channels) are at strides
+4/8/16/32, selected by `out_indices` as for the ResNets.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bevjax.ops import multi_scale_deformable_attention
 
@@ -281,6 +292,187 @@ class SmallCNN(nn.Module, kw_only=True):
         return [x]
 
 
+# ------------------------------------------------------------------------------ VoVNet
+@dataclasses.dataclass(frozen=True)
+class VoVNetSpec:
+    """Channel table of a VoVNet (vovnet-detectron2's `_STAGE_SPECS`)."""
+
+    stem: tuple[int, int, int]  # the three stem convs (strides 2, 1, 2)
+    stage_channels: tuple[int, ...]  # each 3x3 conv of an OSA block in stages 2-5
+    concat_channels: tuple[int, ...]  # the 1x1 aggregation conv = the stage's output
+    layers_per_block: int
+    blocks_per_stage: tuple[int, ...]
+
+
+VOVNET_SPECS = {
+    # 'V-99-eSE' (DD3D's and DETR3D's V2-99): eSE in every block.
+    99: VoVNetSpec((64, 64, 128), (128, 160, 192, 224), (256, 512, 768, 1024), 5, (1, 3, 9, 3)),
+}
+
+
+def max_pool_ceil(x: jax.Array, window: int = 3, stride: int = 2, padding: int = 0) -> jax.Array:
+    """PyTorch `MaxPool2d(window, stride, padding, ceil_mode=True)` of x [B, H, W, C].
+
+    Output size per spatial axis: out = floor((H + 2 p - k + s - 1) / s) + 1, less one if
+    the last window would start at or past H + p (a window must start inside the input or
+    the left padding). The windows that overhang the right / bottom edge see -inf there,
+    as the symmetric padding does, so the max is over the input pixels they cover.
+    -> [B, out_H, out_W, C].
+    """
+    pads = []
+    for axis in (1, 2):
+        size = x.shape[axis]
+        out = (size + 2 * padding - window + stride - 1) // stride + 1
+        if (out - 1) * stride >= size + padding:
+            out -= 1
+        if out < 1:
+            raise ValueError(
+                f"max_pool_ceil: a {size}-pixel axis is too small for a {window}-window "
+                f"with padding {padding} (feature map {tuple(x.shape)})"
+            )
+        # The windows read `span` pixels from the first padded one: -inf past the input,
+        # and input pixels past the span (only when window < stride) are never read.
+        span = (out - 1) * stride + window
+        if span - padding < size:
+            x = jax.lax.slice_in_dim(x, 0, span - padding, axis=axis)
+        pads.append((padding, max(span - padding - size, 0)))
+    return nn.max_pool(x, (window, window), strides=(stride, stride), padding=tuple(pads))
+
+
+class ConvNormReLU(nn.Module, kw_only=True):
+    """k x k conv (no bias, PyTorch padding k // 2) -> frozen BN -> ReLU: `conv`, `norm`
+    (vovnet-detectron2's `{name}/conv`, `{name}/norm`). x [B, H, W, C] -> [B, H/s, W/s, F]."""
+
+    features: int
+    kernel_size: int = 3
+    stride: int = 1
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = _conv(self.features, self.kernel_size, self.stride, "conv", self.dtype)(x)
+        return nn.relu(_frozen_bn("norm", self.dtype)(x))
+
+
+class EffectiveSqueezeExcitation(nn.Module, kw_only=True):
+    """eSE (CenterMask / VoVNetV2): x * hard_sigmoid(fc(mean over H, W of x)) with `fc` a
+    1x1 conv with bias (C -> C). x [B, H, W, C] -> [B, H, W, C].
+
+    hard_sigmoid(z) = relu6(z + 3) / 6, vovnet-detectron2's `Hsigmoid`.
+    """
+
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        channels = x.shape[-1]
+        pooled = jnp.mean(x.astype(jnp.float32), axis=(1, 2), keepdims=True).astype(self.dtype)
+        gate = nn.Conv(channels, (1, 1), kernel_init=_conv_init, dtype=self.dtype, name="fc")(
+            pooled
+        )
+        return x * jax.nn.hard_sigmoid(gate)
+
+
+class OSABlock(nn.Module, kw_only=True):
+    """One-shot aggregation block with eSE (VoVNetV2). x [B, H, W, C_in] -> [B, H, W, C_out].
+
+    `layers_0..L-1`: 3x3 conv-BN-ReLU of `stage_channels` each, chained; `concat`: 1x1
+    conv-BN-ReLU of concat(x, every layer output) to `concat_channels`; `ese`; plus x when
+    `identity` (C_in = C_out).
+    """
+
+    stage_channels: int
+    concat_channels: int
+    layers_per_block: int = 5
+    identity: bool = False
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if self.identity and x.shape[-1] != self.concat_channels:
+            raise ValueError(
+                f"OSABlock: an identity residual needs {self.concat_channels} input channels, "
+                f"got {x.shape[-1]}"
+            )
+        outputs = [x]
+        out = x
+        for i in range(self.layers_per_block):
+            out = ConvNormReLU(features=self.stage_channels, dtype=self.dtype, name=f"layers_{i}")(
+                out
+            )
+            outputs.append(out)
+        out = ConvNormReLU(
+            features=self.concat_channels, kernel_size=1, dtype=self.dtype, name="concat"
+        )(jnp.concatenate(outputs, axis=-1))
+        out = EffectiveSqueezeExcitation(dtype=self.dtype, name="ese")(out)
+        return out + x if self.identity else out
+
+
+class VoVNet(nn.Module, kw_only=True):
+    """VoVNet-99 eSE (DD3D's V2-99) returning the stages in `out_indices` (0 = stage 2 at
+    stride 4 ... 3 = stage 5 at stride 32).
+
+    images [B, H, W, 3] (already normalised) -> list of [B, H/s, W/s, C_s], C_s =
+    256/512/768/1024 (sizes from PyTorch's conv / ceil-mode pooling arithmetic when H, W
+    are not multiples of 32). `base_channels` scales every width by base_channels / 64
+    (64: the published network; narrower only for test fixtures, like the ResNets').
+    """
+
+    depth: int = 99
+    out_indices: Sequence[int] = (3,)
+    base_channels: int = 64
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> list[jax.Array]:
+        spec = vovnet_spec(self.depth, self.base_channels)
+        x = images.astype(self.dtype)
+        for i, (features, stride) in enumerate(zip(spec.stem, (2, 1, 2), strict=True)):
+            x = ConvNormReLU(
+                features=features, stride=stride, dtype=self.dtype, name=f"stem_{i + 1}"
+            )(x)
+        outputs = []
+        for index, blocks in enumerate(spec.blocks_per_stage):
+            stage = index + 2  # vovnet-detectron2 numbers the stages 2-5
+            if stage > 2:
+                x = max_pool_ceil(x, 3, 2)
+            for block in range(blocks):
+                x = OSABlock(
+                    stage_channels=spec.stage_channels[index],
+                    concat_channels=spec.concat_channels[index],
+                    layers_per_block=spec.layers_per_block,
+                    identity=block > 0,
+                    dtype=self.dtype,
+                    name=f"OSA{stage}_{block + 1}",
+                )(x)
+            if index in self.out_indices:
+                outputs.append(x)
+        return outputs
+
+
+def vovnet_spec(depth: int, base_channels: int = 64) -> VoVNetSpec:
+    """The channel table of VoVNet-`depth`, every width scaled by base_channels / 64."""
+    if depth not in VOVNET_SPECS:
+        raise ValueError(f"VoVNet depth must be one of {tuple(VOVNET_SPECS)}, got {depth}")
+    spec = VOVNET_SPECS[depth]
+    widths = np.array([*spec.stem, *spec.stage_channels, *spec.concat_channels])
+    if base_channels < 1 or np.any(widths * base_channels % 64):
+        raise ValueError(
+            f"VoVNet base_channels={base_channels} must scale every width of the channel "
+            f"table {widths.tolist()} by base_channels / 64 to an integer (e.g. 64, 32, 16, 8)"
+        )
+
+    def scaled(values: tuple[int, ...]) -> tuple[int, ...]:
+        return tuple(int(v) * base_channels // 64 for v in values)
+
+    return dataclasses.replace(
+        spec,
+        stem=scaled(spec.stem),
+        stage_channels=scaled(spec.stage_channels),
+        concat_channels=scaled(spec.concat_channels),
+    )
+
+
 def build_backbone(
     name: str,
     *,
@@ -292,7 +484,11 @@ def build_backbone(
     base_channels: int = 64,
     dtype: jnp.dtype = jnp.float32,
 ) -> nn.Module:
-    """'resnet18' | 'resnet50' | 'resnet101' | 'cnn' -> the backbone module."""
+    """'resnet18' | 'resnet50' | 'resnet101' | 'vovnet99' | 'cnn' -> the backbone module.
+
+    `style` and `dcn` are the ResNets'; `base_channels` is the stem width of a ResNet or
+    VoVNet (64 = the published networks).
+    """
     if name == "cnn":
         return SmallCNN(widths=tuple(cnn_widths), strides=tuple(cnn_strides), dtype=dtype)
     if name.startswith("resnet") and name[6:].isdigit():
@@ -305,4 +501,20 @@ def build_backbone(
             base_channels=base_channels,
             dtype=dtype,
         )
-    raise ValueError(f"backbone must be 'resnet18', 'resnet50', 'resnet101' or 'cnn', got {name!r}")
+    if name.startswith("vovnet") and name[6:].isdigit() and int(name[6:]) in VOVNET_SPECS:
+        if dcn:
+            raise ValueError(f"backbone {name!r}: DCNv2 (backbone_dcn) exists only in the ResNets")
+        return VoVNet(
+            depth=int(name[6:]),
+            out_indices=tuple(out_indices),
+            base_channels=base_channels,
+            dtype=dtype,
+        )
+    raise ValueError(f"backbone must be one of {BACKBONES}, got {name!r}")
+
+
+BACKBONES = (
+    "cnn",
+    *(f"resnet{d}" for d in RESNET_STAGE_BLOCKS),
+    *(f"vovnet{d}" for d in VOVNET_SPECS),
+)
