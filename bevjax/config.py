@@ -32,12 +32,15 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.image_hw = {"nano": (128, 224), "tiny": (480, 800), "small": (736, 1280)}.get(
         preset, (928, 1600)
     )
-    # Backbone: 'cnn' (nano) | 'resnet18' | 'resnet50' | 'resnet101'.
+    # Backbone (BACKBONES): 'cnn' (nano) | 'resnet18' | 'resnet50' | 'resnet101' |
+    # 'vovnet99' (V2-99 eSE, the paper's test-set backbone, from DD3D / DETR3D weights; set
+    # image_mean (103.53, 116.28, 123.675), image_std (57.375, 57.12, 58.395), image_bgr
+    # True to normalise as DETR3D's V2-99 configs do). style and dcn are the ResNets'.
     m.backbone = {"nano": "cnn", "tiny": "resnet50"}.get(preset, "resnet101")
     m.backbone_style = "pytorch" if preset in ("nano", "tiny") else "caffe"
     m.backbone_out_indices = (1, 2, 3) if preset == "base" else (3,)  # 3 = C5
     m.backbone_dcn = preset in ("small", "base")  # DCNv2 in stages 3-4 (SPEC 1)
-    m.backbone_base_channels = 64  # ResNet stem width (narrower only for test fixtures)
+    m.backbone_base_channels = 64  # stem width; VoVNet scales every width by base / 64
     m.cnn_widths = (16, 32, 64, 128)  # SmallCNN stages
     m.cnn_strides = ()  # SmallCNN stride per stage (output stride = product); () = all 2
     m.fpn_levels = 4 if preset == "base" else 1
@@ -323,6 +326,9 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Mapping[str, A
 
 
 # ------------------------------------------------------------------ validation
+# bevjax.nn.backbone.BACKBONES (kept here so that configs validate without building models).
+BACKBONES = ("cnn", "resnet18", "resnet50", "resnet101", "vovnet99")
+BACKBONE_STYLES = ("pytorch", "caffe")
 HISTORY_ALIGNMENTS = ("exact", "reference")
 CAN_BUS_MODES = ("relative", "reference")
 QUERY_INITS = ("learned", "heatmap")
@@ -359,6 +365,7 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
     _size("model.bev_hw", m.bev_hw)
     _size("model.image_valid_hw", m.image_valid_hw, allow_empty=True)
     _one_of("model.dtype", m.dtype, DTYPES)
+    _validate_backbone(m)
     _one_of("model.sca", m.sca, SCA_MODES)
     _one_of("model.offsets_from", m.offsets_from, OFFSETS_FROM)
     _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
@@ -379,6 +386,26 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
             "config.model.history_alignment='reference' reads the official can_bus (world "
             "translation delta, absolute yaw, yaw delta in degrees): set "
             "config.model.can_bus_mode='reference' too"
+        )
+
+
+def _validate_backbone(m: ml_collections.ConfigDict) -> None:
+    """model.backbone and the fields that go with it."""
+    _one_of("model.backbone", m.backbone, BACKBONES)
+    _one_of("model.backbone_style", m.get("backbone_style", "pytorch"), BACKBONE_STYLES)
+    _positive_int("model.backbone_base_channels", m.get("backbone_base_channels", 64))
+    if m.backbone == "cnn":
+        return
+    indices = tuple(m.get("backbone_out_indices", (3,)))
+    if not indices or any(isinstance(i, bool) or i not in (0, 1, 2, 3) for i in indices):
+        raise ValueError(
+            f"config.model.backbone_out_indices must be stages among 0-3 (0 = stride 4 ... "
+            f"3 = stride 32) of {m.backbone!r}, got {indices!r}"
+        )
+    if m.backbone.startswith("vovnet") and m.get("backbone_dcn", False):
+        raise ValueError(
+            f"config.model.backbone_dcn=True: DCNv2 exists only in the ResNets, not in "
+            f"{m.backbone!r}; set config.model.backbone_dcn=False"
         )
 
 

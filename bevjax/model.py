@@ -536,13 +536,15 @@ def param_labels(params: Any) -> Any:
     bias (the official `frozen_stages=1`, `norm_cfg=dict(requires_grad=False)`,
     `norm_eval=True`: BN never trains; its running statistics are never updated either,
     they live in 'batch_stats'); the small CNN of nano trains from scratch (GroupNorm), so
-    nothing of it is frozen. 'backbone': the
+    nothing of it is frozen. In a VoVNet (DETR3D's V2-99, `frozen_stages=1`) the stem,
+    stage 2 (OSA2_*) and every BatchNorm ('norm') are frozen. 'backbone': the
     rest of the image backbone (lr x 0.1). 'head': everything else (neck, encoder, head).
     """
 
     tree = params.get("params", params) if hasattr(params, "get") else params
     # Every ResNet stage 1 has >= 2 blocks; the small CNN has one block per stage.
     is_resnet = "layer1_1" in tree.get("image_backbone", {})
+    is_vovnet = "stem_1" in tree.get("image_backbone", {})
 
     def label(path, _):
         keys = [getattr(k, "key", str(k)) for k in path]
@@ -553,6 +555,8 @@ def param_labels(params: Any) -> Any:
         if is_resnet and (inner in ("conv1", "bn1") or inner.startswith("layer1_")):
             return "frozen"
         if is_resnet and any(k.startswith("bn") or k == "downsample_bn" for k in keys[position:]):
+            return "frozen"
+        if is_vovnet and (inner.startswith(("stem_", "OSA2_")) or "norm" in keys[position:]):
             return "frozen"
         return "backbone"
 

@@ -3,7 +3,9 @@
 `import_state_dict(state_dict, config)` maps every key of an official checkpoint (the
 names of fundamentalvision/BEVFormer's `BEVFormer` detector: `img_backbone.*`,
 `img_neck.*`, `pts_bbox_head.*`; or `backbone.*` / `neck.*` of an mmdet3d FCOS3D
-checkpoint; or a bare torchvision / mmdet ResNet) onto the parameter tree of
+checkpoint; or a bare torchvision / mmdet ResNet; or a VoVNet-99 of DD3D
+(`backbone.bottom_up.*`), DETR3D (`img_backbone.*`) or vovnet-detectron2 (bare)) onto the
+parameter tree of
 `bevjax.model.BEVFormer` built from `config`, and reports what matched.
 
 Layouts: PyTorch Conv2d weights are [out, in, kh, kw] (Flax [kh, kw, in, out]), Linear
@@ -153,6 +155,34 @@ def _rule_table() -> list[tuple[re.Pattern, Callable[[re.Match], tuple[str, Tran
         r"backbone\.layer(\d)\.(\d+)\.downsample\.1\.(weight|bias|running_mean|running_var)",
         lambda m: norm(f"layer{m[1]}_{m[2]}/downsample_bn", m[3]),
     )
+    # -- VoVNet-99 (vovnet-detectron2's names, kept by DD3D and DETR3D): `stem.stem_{n}/`,
+    # `stage{s}.OSA{s}_{b}.layers.{i}.OSA{s}_{b}_{i}/`, `...concat.OSA{s}_{b}_concat/`, each
+    # `conv.weight` + `norm.*`, and `...ese.fc.{weight,bias}`. DD3D's detectron2 FPN holds
+    # the network as `bottom_up`; its own FPN keys (`backbone.fpn_*`) stay unused.
+    vov = r"backbone\.(?:bottom_up\.)?"
+    unit = r"/(?:conv\.(weight)|norm\.(weight|bias|running_mean|running_var))"
+
+    def conv_norm(module: str, m: re.Match) -> tuple[str, Transform]:
+        conv_leaf, norm_leaf = m.group(m.re.groups - 1), m.group(m.re.groups)
+        if conv_leaf:
+            return f"params/image_backbone/{module}/conv/kernel", _conv
+        return norm(f"{module}/norm", norm_leaf)
+
+    add(vov + r"stem\.stem_([123])" + unit, lambda m: conv_norm(f"stem_{m[1]}", m))
+    osa = vov + r"stage([2-5])\.OSA\1_(\d+)\."  # the block's stage repeats in its name
+    add(
+        osa + r"layers\.(\d+)\.OSA\1_\2_\3" + unit,
+        lambda m: conv_norm(f"OSA{m[1]}_{m[2]}/layers_{m[3]}", m),
+    )
+    add(osa + r"concat\.OSA\1_\2_concat" + unit, lambda m: conv_norm(f"OSA{m[1]}_{m[2]}/concat", m))
+    add(
+        osa + r"ese\.fc\.(weight|bias)",
+        lambda m: (
+            f"params/image_backbone/OSA{m[1]}_{m[2]}/ese/fc/"
+            + ("kernel" if m[3] == "weight" else "bias"),
+            _conv if m[3] == "weight" else _same,
+        ),
+    )
     # -- neck (mmdet FPN; ConvModule wraps the conv as `.conv`)
     add(
         r"neck\.(lateral|fpn)_convs\.(\d+)\.conv\.(weight|bias)",
@@ -255,7 +285,8 @@ _PREFIXES = (
     ("backbone.", "backbone."),  # mmdet3d FCOS3D / mmdet detectors
     ("neck.", "neck."),
 )
-_BARE_RESNET = re.compile(r"^(conv1|bn1|layer\d|fc)\.")
+# A torchvision ResNet or a vovnet-detectron2 VoVNet saved without a prefix.
+_BARE_BACKBONE = re.compile(r"^(conv1|bn1|layer\d|fc|stem|stage[2-5])\.")
 
 
 def _canonical_key(key: str) -> str | None:
@@ -265,7 +296,7 @@ def _canonical_key(key: str) -> str | None:
     for prefix, namespace in _PREFIXES:
         if key.startswith(prefix):
             return namespace + key[len(prefix) :]
-    if _BARE_RESNET.match(key):  # torchvision resnet*.pth: the backbone without a prefix
+    if _BARE_BACKBONE.match(key):  # e.g. torchvision resnet*.pth: the backbone alone
         return "backbone." + key
     return None
 
@@ -348,7 +379,7 @@ def import_state_dict(
                 f"{key}: official shape {tuple(array.shape)} -> {value.shape} does not fit "
                 f"bevjax's {path} {tuple(expected[path])}; is the config the checkpoint's "
                 "(preset, embed_dims, num_heads, bev size, num_query, num_cams, backbone "
-                "depth / base channels, points)?"
+                "(resnet / vovnet) depth / base channels, points)?"
             )
         if path in values:
             raise CheckpointMismatchError(f"{key}: a second source for {path}")
