@@ -235,6 +235,10 @@ def test_vovnet_widths_must_scale_to_integers():
         backbone.vovnet_spec(98)
     with pytest.raises(ValueError, match="DCNv2"):
         backbone.build_backbone("vovnet99", dcn=True)
+    with pytest.raises(ValueError, match=r"out_indices \(4,\) must be stages"):
+        backbone.build_backbone("vovnet99", out_indices=(4,)).init(
+            jax.random.key(0), jnp.zeros((1, 32, 32, 3))
+        )
 
 
 # ----------------------------------------------------------------- config
@@ -292,12 +296,17 @@ def narrow_config():
 
 
 @pytest.fixture(scope="module")
-def dd3d_checkpoint(narrow_config, tmp_path_factory):
-    """Random bevjax VoVNet variables and the DD3D-style .pth (detectron2's {'model': ...}
-    with the FPN's own keys beside the network) written from them."""
+def abstract_model(narrow_config):
     from bevjax import predict
 
-    abstract = jax.eval_shape(lambda r: predict.init_params(narrow_config, r), jax.random.key(0))
+    return jax.eval_shape(lambda r: predict.init_params(narrow_config, r), jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def dd3d_checkpoint(abstract_model, tmp_path_factory):
+    """Random bevjax VoVNet variables and the DD3D-style .pth (detectron2's {'model': ...}
+    with the FPN's own keys beside the network) written from them."""
+    abstract = abstract_model
     backbone_abstract = {c: abstract[c]["image_backbone"] for c in ("params", "batch_stats")}
     variables = random_variables(backbone_abstract, np.random.default_rng(5))
     spec = backbone.vovnet_spec(99, 8)
@@ -382,11 +391,8 @@ def test_missing_extra_and_misshapen_keys_are_named(narrow_config, dd3d_checkpoi
         import_state_dict(bad, narrow_config, fill_missing=False)
 
 
-def test_param_labels_freeze_vovnet_stem_stage2_and_batchnorm(narrow_config):
-    from bevjax import predict
-
-    abstract = jax.eval_shape(lambda r: predict.init_params(narrow_config, r), jax.random.key(0))
-    labels = param_labels(abstract["params"])["image_backbone"]
+def test_param_labels_freeze_vovnet_stem_stage2_and_batchnorm(abstract_model):
+    labels = param_labels(abstract_model["params"])["image_backbone"]
     for name in ("stem_1", "stem_3", "OSA2_1"):
         assert set(jax.tree.leaves(labels[name])) == {"frozen"}, name
     block = labels["OSA4_3"]

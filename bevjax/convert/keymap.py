@@ -29,6 +29,8 @@ Two values change on the way in, both exactly (negation and reordering):
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
 import re
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -313,6 +315,22 @@ def _set(tree: dict, path: str, value: np.ndarray) -> None:
     node[parts[-1]] = value
 
 
+@functools.lru_cache(maxsize=8)
+def _expected_shapes(config_json: str) -> tuple[tuple[str, tuple[int, ...]], ...]:
+    """(bevjax path, shape) of every variable of the model of a config (as JSON): traced
+    once per config, since tracing a whole model costs seconds on a CPU."""
+    import ml_collections
+
+    from bevjax import predict
+
+    config = ml_collections.ConfigDict(json.loads(config_json))
+    abstract = jax.eval_shape(lambda r: predict.init_params(config, r), jax.random.key(0))
+    return tuple(
+        (_path_of(path), tuple(leaf.shape))
+        for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]
+    )
+
+
 def import_state_dict(
     state_dict: Mapping[str, np.ndarray],
     config: Any,
@@ -342,11 +360,7 @@ def import_state_dict(
     """
     from bevjax import predict  # late: keeps the key map importable without building models
 
-    abstract = jax.eval_shape(lambda r: predict.init_params(config, r), jax.random.key(0))
-    expected = {
-        _path_of(path): leaf.shape
-        for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]
-    }
+    expected = dict(_expected_shapes(config.to_json()))
     report = ImportReport()
     values: dict[str, np.ndarray] = {}
     for key in sorted(state_dict):

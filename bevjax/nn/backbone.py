@@ -426,6 +426,12 @@ class VoVNet(nn.Module, kw_only=True):
     @nn.compact
     def __call__(self, images: jax.Array) -> list[jax.Array]:
         spec = vovnet_spec(self.depth, self.base_channels)
+        stages = range(len(spec.blocks_per_stage))
+        if not self.out_indices or any(i not in stages for i in self.out_indices):
+            raise ValueError(
+                f"VoVNet out_indices {tuple(self.out_indices)} must be stages among "
+                f"{tuple(stages)} (0 = stage 2 at stride 4 ... 3 = stage 5 at stride 32)"
+            )
         x = images.astype(self.dtype)
         for i, (features, stride) in enumerate(zip(spec.stem, (2, 1, 2), strict=True)):
             x = ConvNormReLU(
