@@ -653,3 +653,128 @@ def set_frames(config: ml_collections.ConfigDict, frames: int, window: int | Non
     config.data.clip_window = frames if window is None else window
     if frames == 1:
         config.model.temporal = False
+
+
+# ------------------------------------------------------------------------- Waymo
+# The paper's Waymo setting (Sec. 4.2): a 300 x 220 BEV of 0.5 m cells over x in
+# [-35, 75] m and y in [-75, 75] m (the ego car at column 70, row 150); rows run along y
+# and columns along x, so bev_hw = (H, W) = (300, 220). The z range is the reference
+# Waymo dataset config's ([-2, 4] m: the vehicle frame's origin is on the ground).
+WAYMO_PC_RANGE = (-35.0, -75.0, -2.0, 75.0, 75.0, 4.0)
+WAYMO_POST_CENTER_RANGE = (-45.0, -85.0, -10.0, 85.0, 85.0, 10.0)
+WAYMO_BEV_HW = (300, 220)
+# Waymo cameras are 1920 wide; the front three 1280 tall, the side two 886 (the reader
+# zero-pads them at the bottom to 1280, which moves no pixel). The paper gives no image
+# size; the reference Waymo config feeds the native images padded to a multiple of 32,
+# so base keeps 1280 x 1920, and tiny / small scale them by SPEC 1's 0.5 / 0.8.
+WAYMO_IMAGE_HW = {
+    "tiny": (640, 960),
+    "small": (1024, 1536),
+    "base": (1280, 1920),
+}
+WAYMO_TRAIN_FRAMES = 158081  # frames of the 798 training contexts (v1.4 / v2)
+WAYMO_FRAME_INTERVAL = 5  # the paper trains on every 5th frame
+WAYMO_OPTIONS = ("static", "front", "local", "smoke")
+
+
+def waymo_config(preset: str = "base", options: Sequence[str] = ()) -> ml_collections.ConfigDict:
+    """BEVFormer on the Waymo Open Dataset v2 (paper Table 2; experiments/configs/
+    table_waymo.py): `preset` tiny / small / base with the paper's Waymo BEV and ranges, 5
+    cameras, vehicles only (one class, labelled 'car'), boxes no camera sees removed,
+    every 5th training frame, evaluated with the Waymo 3D AP / APH (IoU 0.5 and 0.7, L1
+    and L2) and the nuScenes metrics. Options: 'static' (BEVFormer-S), 'front' (the
+    paper's starred row: the FRONT camera only and its labels), 'local' (a few steps on
+    one device), 'smoke' (a shrunk model for tests and CPUs; any preset)."""
+    _one_of("Waymo preset", preset, ("tiny", "small", "base"))
+    unknown = set(options) - set(WAYMO_OPTIONS)
+    if unknown:
+        raise ValueError(f"Waymo config: unknown options {sorted(unknown)}")
+    config = get_config(preset)
+    cameras = ("FRONT",) if "front" in options else (
+        "FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT",
+    )  # fmt: skip
+
+    d = config.data
+    d.source = "waymo"
+    d.root = ""  # set --config.data.root=/path/to/waymo_open_dataset_v_2_0_0
+    d.bev_frame = "ego"  # the vehicle frame of each frame
+    d.resize_hw = d.image_hw = WAYMO_IMAGE_HW[preset]
+    d.waymo = ml_collections.ConfigDict(
+        {
+            "frame_interval": WAYMO_FRAME_INTERVAL,  # training split
+            "eval_frame_interval": 1,  # validation: every frame
+            "classes": "vehicle",
+            "visible_only": True,  # the paper drops boxes no camera sees (train and val)
+            "undistort": True,  # images resampled to the pinhole K of lidar2img
+            "cameras": cameras,
+        }
+    )
+
+    m = config.model
+    m.num_cams = len(cameras)
+    m.num_classes = 1
+    m.image_hw = m.image_valid_hw = d.image_hw
+    m.bev_hw = WAYMO_BEV_HW
+    m.pc_range = WAYMO_PC_RANGE
+    m.post_center_range = WAYMO_POST_CENTER_RANGE
+    m.temporal = "static" not in options
+    # About one hit query in four per camera, as the nuScenes rig's busiest camera; the
+    # front camera alone (50 deg) sees fewer.
+    m.sca_capacity = WAYMO_BEV_HW[0] * WAYMO_BEV_HW[1] // 2
+
+    config.eval.waymo_metrics = True
+    config.eval.waymo_iou = (0.5, 0.7)
+
+    t = config.train
+    t.batch_size = 8
+    samples = WAYMO_TRAIN_FRAMES // WAYMO_FRAME_INTERVAL
+    t.steps = NUSCENES_EPOCHS * samples // t.batch_size  # the paper's 24 epochs
+    t.checkpoint_every = 2000
+    t.log_every = 50
+    t.eval_every = samples // t.batch_size * 4
+    config.parallel.num_devices = 0
+
+    if "local" in options:
+        t.batch_size = 1
+        t.steps, t.warmup_steps = 10, 2
+        t.checkpoint_every, t.log_every, t.eval_every = 5, 1, 0
+        config.parallel.num_devices = 1
+    if "smoke" in options:
+        _shrink_for_waymo_smoke(config)
+    return config
+
+
+def _shrink_for_waymo_smoke(config: ml_collections.ConfigDict) -> None:
+    """nano-sized parts on a small BEV over the Waymo range, 64 x 96 images (the test
+    fixture's size), a few steps on one device."""
+    m = config.model
+    m.backbone, m.backbone_style = "cnn", "pytorch"
+    m.backbone_out_indices, m.backbone_dcn, m.fpn_levels = (3,), False, 1
+    m.cnn_widths = (8, 16)  # output stride 4: 16 x 24 features
+    m.image_mean, m.image_std, m.image_bgr = (
+        (123.675, 116.28, 103.53),
+        (58.395, 57.12, 57.375),
+        False,
+    )
+    m.embed_dims, m.num_heads, m.ffn_dims = 16, 2, 32
+    m.bev_hw = (10, 8)
+    m.num_encoder_layers, m.num_decoder_layers = 1, 1
+    m.num_queries = m.max_detections = 10
+    m.sca_capacity = 0
+    m.grid_mask_prob = 0.0
+    m.image_hw = m.image_valid_hw = (64, 96)
+    d = config.data
+    d.resize_hw = d.image_hw = (64, 96)
+    d.photometric = False
+    d.num_workers = 0
+    d.max_gt = 8  # at most the number of queries
+    d.waymo.frame_interval = 1
+    t = config.train
+    # One-frame clips: the test's compile time is the train step's (the history is still
+    # carried frame to frame at evaluation).
+    t.batch_size, t.clip_length = 1, 1
+    t.steps, t.warmup_steps = 2, 1
+    t.checkpoint_every, t.log_every, t.eval_every = 2, 1, 0
+    t.allow_random_backbone = True
+    t.learning_rate, t.backbone_lr_multiplier = 1e-3, 1.0
+    config.parallel.num_devices = 1

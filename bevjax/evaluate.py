@@ -118,6 +118,7 @@ def evaluate_detections(
     state = empty_state
     results, gt, ego_translations, kept = {}, {}, {}, []
     seg_iou = segmentation.BEVIoU(threshold=float(config.eval.segmentation_threshold))
+    waymo_frames = [] if config.eval.get("waymo_metrics", False) else None
     for batch in frames:
         if not history:
             state = empty_state
@@ -135,6 +136,8 @@ def evaluate_detections(
         gt[token] = frame_gt(frame)
         if "ego_translation" in frame:
             ego_translations[token] = np.asarray(frame["ego_translation"], np.float64).tolist()
+        if waymo_frames is not None:
+            waymo_frames.append(waymo_frame(frame, detections))
         if len(kept) < keep_frames:
             kept.append((dict(frame), detections))
     if not gt:
@@ -144,7 +147,73 @@ def evaluate_detections(
     )
     if seg_iou.num_samples:
         metrics["segmentation_iou"] = seg_iou.compute()
+    if waymo_frames is not None:
+        metrics["waymo"] = waymo_metrics(
+            waymo_frames, metrics, tuple(config.eval.get("waymo_iou", (0.5, 0.7)))
+        )
     return metrics, results, kept
+
+
+# ------------------------------------------------------------------ Waymo (paper Table 2)
+WAYMO_CLASS = 0  # the vehicle class, labelled 'car' (SPEC 6 index 0) by the Waymo reader
+
+
+def waymo_frame(frame: Mapping[str, Any], detections: Mapping[str, np.ndarray]) -> dict:
+    """One frame's vehicle GT and detections for `waymo_metrics` (BEV frame).
+
+    GT: the boxes of label 0 with at least one LiDAR point (the toolkit ignores empty
+    ones), `gt [G, 9]` and `level [G]` (Waymo difficulty 1 / 2; 1 where the frame has
+    none). Detections: `pred [P, 9]`, `score [P]` of label 0 (and `valid`)."""
+    labels = np.asarray(frame["gt_labels"])
+    keep = labels == WAYMO_CLASS
+    if "gt_num_pts" in frame:
+        keep &= np.asarray(frame["gt_num_pts"]) != 0
+    level = np.asarray(frame.get("gt_difficulty", np.ones_like(labels)))[keep]
+    mine = np.asarray(detections["labels"]) == WAYMO_CLASS
+    if "valid" in detections:
+        mine &= np.asarray(detections["valid"], bool)
+    return {
+        "gt": np.asarray(frame["gt_boxes"], np.float64)[keep],
+        "level": np.where(level == 2, 2, 1),
+        "pred": np.asarray(detections["boxes"], np.float64)[mine],
+        "score": np.asarray(detections["scores"], np.float64)[mine],
+    }
+
+
+def waymo_metrics(
+    frames: list[dict], nuscenes: Mapping[str, Any], iou_thresholds=(0.5, 0.7)
+) -> dict[str, float]:
+    """The paper's Table 2 numbers of the vehicle class.
+
+    Waymo metrics (`bevjax.eval.waymo.average_precision`): 'L1/AP@t', 'L1/APH@t' against
+    the LEVEL_1 GT only, 'L2/AP@t', 'L2/APH@t' against all (LEVEL_1 + LEVEL_2). The
+    toolkit ignores detections matched to a LEVEL_2 box in its LEVEL_1 score; here they
+    count as false positives, so L1 reads a little low.
+    nuScenes metrics of the same class ('car' of `nuscenes['per_class']`): 'AP', 'ATE',
+    'ASE', 'AOE' and 'NDS_dagger', the paper's NDS with ATE and AAE set to 1:
+    (5 AP + (1 - ASE) + (1 - AOE) + (1 - AVE)) / 10, each TP term at least 0 (AVE NaN,
+    where the data has no velocities, scores 0).
+    """
+    from bevjax.eval import waymo as waymo_eval
+
+    out: dict[str, float] = {}
+    for level in (1, 2):
+        gt = [f["gt"][f["level"] <= level] for f in frames]
+        ap = waymo_eval.average_precision(
+            gt, [f["pred"] for f in frames], [f["score"] for f in frames], iou_thresholds
+        )
+        for t in iou_thresholds:
+            out[f"L{level}/AP@{t}"] = ap[f"AP@{t}"]
+            out[f"L{level}/APH@{t}"] = ap[f"APH@{t}"]
+        out[f"L{level}/num_gt"] = ap["num_gt"]
+    car = nuscenes["per_class"]["car"]
+    for key in ("AP", "ATE", "ASE", "AOE", "AVE"):
+        out[key] = float(car[key])
+    scores = [
+        max(0.0, 1.0 - v) if math.isfinite(v) else 0.0 for v in (car["ASE"], car["AOE"], car["AVE"])
+    ]
+    out["NDS_dagger"] = (5.0 * out["AP"] + sum(scores)) / 10.0
+    return out
 
 
 def detection_config(config: ml_collections.ConfigDict) -> detection.DetectionConfig:
@@ -158,6 +227,8 @@ def detection_config(config: ml_collections.ConfigDict) -> detection.DetectionCo
 def summary(metrics: Mapping[str, Any]) -> dict[str, float]:
     """The headline numbers: `constants.METRIC_KEYS` (+ IoU_<class> with segmentation)."""
     out = {k: float(metrics[k]) for k in constants.METRIC_KEYS}
+    if "waymo" in metrics:
+        out.update({f"waymo/{k}": float(v) for k, v in metrics["waymo"].items()})
     if "segmentation_iou" in metrics:
         out.update({f"IoU_{k}": float(v) for k, v in metrics["segmentation_iou"].items()})
     return out
@@ -292,6 +363,8 @@ def report_markdown(metrics: Mapping[str, Any], extra: Mapping[str, Any] | None 
     """The metrics table in Markdown, + recall by visibility and the extrinsics-noise
     levels where `extra` has them."""
     markdown = detection.format_markdown(metrics)
+    if "waymo" in metrics:
+        markdown += "\n" + format_waymo(metrics["waymo"], markdown=True)
     extra = extra or {}
     if "visibility" in extra:
         bins = extra["visibility"]["recall"]
@@ -302,6 +375,21 @@ def report_markdown(metrics: Mapping[str, Any], extra: Mapping[str, Any] | None 
         for level, m in extra["robustness"].items():
             markdown += f"| {level} | {m['NDS']:.3f} | {m['mAP']:.3f} |\n"
     return markdown
+
+
+def format_waymo(waymo: Mapping[str, float], markdown: bool = False) -> str:
+    """The paper's Table 2 columns: APH at each IoU for L1 / L2, then NDS-dagger, AP, ATE,
+    ASE, AOE of the vehicle class (plain text, or a Markdown table)."""
+    keys = [k for k in waymo if "/APH@" in k] + ["NDS_dagger", "AP", "ATE", "ASE", "AOE"]
+    values = [f"{float(waymo[k]):.3f}" for k in keys]
+    if markdown:
+        return (
+            "| " + " | ".join(keys) + " |\n|" + "---|" * len(keys) + "\n| "
+            + " | ".join(values) + " |\n"
+        )  # fmt: skip
+    return "Waymo (vehicle):\n" + "\n".join(
+        f"  {k:>12}  {v}" for k, v in zip(keys, values, strict=True)
+    )
 
 
 def write_report(metrics: Mapping[str, Any], out_dir: str, extra: Mapping | None = None) -> None:

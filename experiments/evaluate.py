@@ -9,6 +9,14 @@
   python -m experiments.evaluate --config experiments/configs/synthetic.py:nano \
       --checkpoint runs/demo/temporal/checkpoints --out_dir /tmp/eval
 
+A Waymo config (`bevjax.config.waymo_config`, experiments/configs/table_waymo.py) adds
+the paper's Table 2 numbers of the vehicle class: Waymo 3D AP / APH at IoU 0.5 and 0.7
+for LEVEL_1 and LEVEL_2, and the nuScenes AP, ATE, ASE, AOE with NDS-dagger:
+
+  python -m experiments.evaluate --config experiments/configs/table_waymo.py:5cam \
+      --config.data.root=/data/waymo_v2 --checkpoint runs/waymo/5cam/checkpoints \
+      --out_dir /tmp/eval
+
 Flags, wiring and printing only (`bevjax.evaluate` does the work). Writes
 `metrics.json` (NaN as null) and `metrics.md` into --out_dir and prints the
 plain-text table (NDS, mAP, mATE, mASE, mAOE, mAVE, mAAE and per class). With
@@ -96,6 +104,8 @@ def main(argv):
         )
         results = None
     print(det.format_table(metrics))
+    if "waymo" in metrics:  # a Waymo config (config.eval.waymo_metrics): paper Table 2
+        print("\n" + evaluate_lib.format_waymo(metrics["waymo"]))
     if "visibility" in extra:
         recall = extra["visibility"]["recall"]
         print("\nrecall by visibility: " + "  ".join(f"{k}: {v:.3f}" for k, v in recall.items()))

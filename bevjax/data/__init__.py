@@ -5,7 +5,7 @@ contract) and exposes `scene_ids [F]` and `timestamps [F]` (frames grouped by sc
 time order) for clip sampling.
 
 - `make_source(config, split)`: the source named by `config.data.source` in
-  {'synthetic', 'nuscenes', 'mcap'}; 'synthetic' generates the dataset under
+  {'synthetic', 'nuscenes', 'mcap', 'waymo'}; 'synthetic' generates the dataset under
   `config.data.root` first when it is missing.
 - `generate_synthetic(root, num_scenes, samples_per_scene, scale, seed, formats)`.
 - `loader.make_train_loader(config, source, *, seed, shard_index, shard_count)`,
@@ -36,7 +36,7 @@ __all__ = [
     "make_source",
 ]
 
-SOURCES = ("synthetic", "nuscenes", "mcap")
+SOURCES = ("synthetic", "nuscenes", "mcap", "waymo")
 
 
 def generate_synthetic(root: str, *args: Any, **kwargs: Any) -> dict:
@@ -62,6 +62,9 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     'nuscenes': `NuScenesSource(root, config.data.version, split, config.data.bev_frame)`.
     'mcap': `McapSource` over `root` (a file or a directory of per-scene files); the split
     selects files by scene name through `root/splits.json` when it exists.
+    'waymo': `waymo.WaymoSource` over the v2 Parquet files under `root/<split folder>/`,
+    with `config.data.waymo.*` (`config.waymo_config` sets the paper's: every
+    `frame_interval`-th frame of the training split, vehicles, boxes seen by a camera).
     With `config.model.seg_head` the synthetic frames also carry `gt_seg [5, H, W]` BEV
     masks on the model's grid (`synthetic.SegmentationSource`); other sources have none
     (nuScenes map rasters are not read yet), so a seg model trains only on the synthetic
@@ -116,6 +119,22 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
 
         return NuScenesSource(
             root, data.version, split, bev_frame=data.bev_frame, can_bus_layout=can_bus_layout
+        )
+    if kind == "waymo":
+        from bevjax.data.waymo import WAYMO_CAMERAS, WaymoSource
+
+        wcfg = data.get("waymo", ml_collections.ConfigDict())
+        training = split in ("train", "training")
+        interval = wcfg.get("frame_interval", 1) if training else wcfg.get("eval_frame_interval", 1)
+        return WaymoSource(
+            root,
+            split,
+            frame_interval=int(interval),
+            classes=wcfg.get("classes", "vehicle"),
+            visible_only=bool(wcfg.get("visible_only", True)),
+            undistort=bool(wcfg.get("undistort", True)),
+            cameras=tuple(wcfg.get("cameras", WAYMO_CAMERAS)),
+            can_bus_layout=can_bus_layout,
         )
     from bevjax.data import splits as splits_lib
     from bevjax.data.mcap_io import McapSource

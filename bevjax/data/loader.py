@@ -48,6 +48,8 @@ from bevjax.data import clips as clips_lib
 from bevjax.data import transforms as T
 
 GT_INT_KEYS = ("gt_labels", "gt_attrs", "gt_visibility", "gt_num_pts", "gt_instance")
+# Padded too where a source has them (Waymo: difficulty level, cameras seeing the box).
+OPTIONAL_GT_INT_KEYS = ("gt_difficulty", "gt_num_cams")
 HOST_KEYS = ("sample_token", "ego_translation", "log_time_ns")
 
 
@@ -147,7 +149,7 @@ def filter_and_pad_gt(
     padded = np.zeros((max_gt, 9), np.float32)
     padded[: len(idx)] = kept
     out["gt_boxes"] = padded
-    for key in GT_INT_KEYS:
+    for key in GT_INT_KEYS + tuple(k for k in OPTIONAL_GT_INT_KEYS if k in frame):
         values = np.full(max_gt, -1, np.int32)
         if key in frame:
             values[: len(idx)] = np.asarray(frame[key])[idx]
@@ -203,8 +205,11 @@ class ClipTransform(grain.RandomMapTransform):
     is used by 'bevjax' only.
     """
 
-    def __init__(self, source, data: ml_collections.ConfigDict, length: int, window: int):
+    def __init__(
+        self, source, data: ml_collections.ConfigDict, length: int, window: int, pc_range=PC_RANGE
+    ):
         self.source = source
+        self.pc_range = tuple(pc_range)  # GT kept inside the model's (x, y) range
         self.data = ml_collections.ConfigDict(data.to_dict())  # picklable snapshot
         self.length = length
         self.window = window
@@ -234,7 +239,10 @@ class ClipTransform(grain.RandomMapTransform):
                 photometric=bool(self.data.get("photometric", False)),
             )
             frame = filter_and_pad_gt(
-                frame, int(self.data.max_gt), keep_empty=not self.data.get("filter_empty_gt", True)
+                frame,
+                int(self.data.max_gt),
+                keep_empty=not self.data.get("filter_empty_gt", True),
+                pc_range=self.pc_range,
             )
             frame = device_arrays(frame, skip=HOST_KEYS)
             frame["valid"] = np.bool_(ok)
@@ -313,7 +321,13 @@ def make_train_loader(
         seed=int(seed) % 2**32,
     )
     operations = [
-        ClipTransform(source, data, int(config.train.clip_length), int(data.clip_window)),
+        ClipTransform(
+            source,
+            data,
+            int(config.train.clip_length),
+            int(data.clip_window),
+            pc_range=config.get("model", {}).get("pc_range", PC_RANGE),
+        ),
         grain.Batch(batch_size=global_batch // shard_count, drop_remainder=True),
     ]
     workers = int(data.get("num_workers", 0)) if worker_count is None else worker_count

@@ -1,0 +1,375 @@
+"""The Waymo Open Dataset v2 reader (bevjax/data/waymo.py) on a tiny dataset written
+here in the release's own format: the file layout, Parquet column names and nested
+types of the v2 components (waymo_open_dataset/v2/perception/*.py, flattened as its
+component.py does). Hand-computed projections, the length / width mapping, bev2global,
+the visibility filter from each of its three sources, undistortion against
+`geometry.distort`, bad files, and the fixture through training and the evaluate CLI.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from bevjax import config as config_lib
+from bevjax import poses
+from bevjax.data import DataFormatError, make_source
+from bevjax.data import waymo as W
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+T0 = 1_557_000_000_000_000  # micros
+F, CX_FRONT, CY_FRONT, CY_SIDE = 60.0, 48.0, 32.0, 22.0
+# (name, id, yaw deg, position, (H, W)): Waymo's rig, shrunk (side cameras shorter).
+RIG = (
+    ("FRONT", 1, 0.0, (1.5, 0.0, 2.0), (64, 96)),
+    ("FRONT_LEFT", 2, 45.0, (1.4, 0.2, 2.0), (64, 96)),
+    ("FRONT_RIGHT", 3, -45.0, (1.4, -0.2, 2.0), (64, 96)),
+    ("SIDE_LEFT", 4, 90.0, (1.2, 0.3, 2.0), (44, 96)),
+    ("SIDE_RIGHT", 5, -90.0, (1.2, -0.3, 2.0), (44, 96)),
+)
+# Boxes in the vehicle frame: (id, type, centre, size (l, w, h), heading, speed, points).
+BOXES = (
+    ("car_front", 1, (20.0, 2.0, 1.0), (4.5, 2.0, 1.6), 0.3, (3.0, 0.5), 120),
+    ("car_behind", 1, (-20.0, 0.0, 1.0), (4.5, 2.0, 1.6), 0.0, (0.0, 0.0), 80),  # no camera
+    ("car_sparse", 1, (15.0, -14.0, 1.0), (4.0, 1.8, 1.5), -0.5, (0.0, 0.0), 3),  # LEVEL_2
+    ("walker", 2, (10.0, -3.0, 0.9), (0.8, 0.8, 1.8), 0.0, (1.0, 0.0), 40),
+    ("sign", 3, (12.0, 5.0, 2.0), (0.1, 0.8, 0.8), 0.0, (0.0, 0.0), 10),
+)
+
+
+def _yaw(deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def extrinsic(cam) -> np.ndarray:
+    _, _, yaw, position, _ = cam
+    return poses.make_transform(_yaw(yaw), np.asarray(position))
+
+
+def world_from_vehicle(k: int) -> np.ndarray:
+    return poses.make_transform(_yaw(30.0 + 2.0 * k), np.array([100.0 + 1.5 * k, 50.0, 3.0]))
+
+
+def _transforms(matrices) -> pa.Array:
+    return pa.array([np.asarray(m, np.float64).ravel().tolist() for m in matrices],
+                    pa.list_(pa.float64(), 16))  # fmt: skip
+
+
+def _write(root, split, component, context, columns: dict) -> str:
+    path = os.path.join(root, split, component, f"{context}.parquet")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    pq.write_table(pa.table(columns), path, row_group_size=4)  # several row groups
+    return path
+
+
+def write_context(root, split, context, frames=3, visibility="projected", distortion=()):
+    """One context of `frames` 10 Hz frames: camera_image, camera_calibration, lidar_box,
+    vehicle_pose, plus projected_lidar_box ('projected') or lidar_camera_synced_box
+    ('synced') or neither ('none': the reader projects). `distortion` = (camera index,
+    k1) pairs."""
+    times = [T0 + 100_000 * k for k in range(frames)]
+    s = pa.string()
+    n = len(RIG)
+    D = np.zeros((n, 5))
+    for c, k1 in distortion:
+        D[c, 0] = k1
+    cal = {
+        "key.segment_context_name": pa.array([context] * n, s),
+        "key.camera_name": pa.array([c[1] for c in RIG], pa.int8()),
+    }
+    cy = [CY_FRONT if c[4][0] == 64 else CY_SIDE for c in RIG]
+    for name, values in (("f_u", [F] * n), ("f_v", [F] * n), ("c_u", [CX_FRONT] * n),
+                         ("c_v", cy)):  # fmt: skip
+        cal[f"[CameraCalibrationComponent].intrinsic.{name}"] = pa.array(values, pa.float64())
+    for i, name in enumerate(("k1", "k2", "p1", "p2", "k3")):
+        cal[f"[CameraCalibrationComponent].intrinsic.{name}"] = pa.array(D[:, i], pa.float64())
+    cal["[CameraCalibrationComponent].extrinsic.transform"] = _transforms(map(extrinsic, RIG))
+    cal["[CameraCalibrationComponent].width"] = pa.array([c[4][1] for c in RIG], pa.int32())
+    cal["[CameraCalibrationComponent].height"] = pa.array([c[4][0] for c in RIG], pa.int32())
+    cal["[CameraCalibrationComponent].rolling_shutter_direction"] = pa.array([2] * n, pa.int8())
+    _write(root, split, "camera_calibration", context, cal)
+
+    rows = [(t, cam) for t in times for cam in RIG]
+    images = []
+    for k, (_, cam) in enumerate(rows):
+        h, w = cam[4]
+        image = np.zeros((h, w, 3), np.uint8)
+        image[..., 0] = 40 * cam[1]
+        image[..., 1] = np.arange(w, dtype=np.uint8)[None] * 2
+        image[..., 2] = 10 * (k % 7)
+        images.append(cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))[1].tobytes())
+    img = {
+        "key.segment_context_name": pa.array([context] * len(rows), s),
+        "key.frame_timestamp_micros": pa.array([t for t, _ in rows], pa.int64()),
+        "key.camera_name": pa.array([c[1] for _, c in rows], pa.int8()),
+        "[CameraImageComponent].image": pa.array(images, pa.binary()),
+        "[CameraImageComponent].pose.transform": _transforms(
+            [world_from_vehicle(times.index(t)) for t, _ in rows]
+        ),
+        "[CameraImageComponent].velocity.linear_velocity.x":
+            pa.array([15.0] * len(rows), pa.float32()),
+        "[CameraImageComponent].pose_timestamp":
+            pa.array([t * 1e-6 for t, _ in rows], pa.float64()),
+        "[CameraImageComponent].rolling_shutter_params.shutter": pa.array([0.01] * len(rows)),
+    }  # fmt: skip
+    _write(root, split, "camera_image", context, img)
+
+    _write(root, split, "vehicle_pose", context, {
+        "key.segment_context_name": pa.array([context] * frames, s),
+        "key.frame_timestamp_micros": pa.array(times, pa.int64()),
+        "[VehiclePoseComponent].world_from_vehicle.transform": _transforms(
+            [world_from_vehicle(k) for k in range(frames)]
+        ),
+    })  # fmt: skip
+
+    # Every box moves with its speed from frame to frame (0.1 s).
+    entries = [(t, k, b) for k, t in enumerate(times) for b in BOXES]
+    box = {
+        "key.segment_context_name": pa.array([context] * len(entries), s),
+        "key.frame_timestamp_micros": pa.array([t for t, _, _ in entries], pa.int64()),
+        "key.laser_object_id": pa.array([b[0] for _, _, b in entries], s),
+    }
+    for a, axis in enumerate("xyz"):
+        box[f"[LiDARBoxComponent].box.center.{axis}"] = pa.array(
+            [b[2][a] + (0.1 * k * b[5][a] if a < 2 else 0.0) for _, k, b in entries], pa.float64()
+        )
+        box[f"[LiDARBoxComponent].box.size.{axis}"] = pa.array(
+            [b[3][a] for _, _, b in entries], pa.float64()
+        )
+    box["[LiDARBoxComponent].box.heading"] = pa.array([b[4] for _, _, b in entries], pa.float64())
+    box["[LiDARBoxComponent].type"] = pa.array([b[1] for _, _, b in entries], pa.int8())
+    points = pa.array([b[6] for _, _, b in entries], pa.int64())
+    box["[LiDARBoxComponent].num_lidar_points_in_box"] = points
+    box["[LiDARBoxComponent].num_top_lidar_points_in_box"] = points
+    for a, axis in enumerate("xyz"):
+        box[f"[LiDARBoxComponent].speed.{axis}"] = pa.array(
+            [b[5][a] if a < 2 else 0.0 for _, _, b in entries], pa.float64()
+        )
+    box["[LiDARBoxComponent].difficulty_level.detection"] = pa.array([1] * len(entries), pa.int8())
+    box["[LiDARBoxComponent].difficulty_level.tracking"] = pa.array([1] * len(entries), pa.int8())
+    _write(root, split, "lidar_box", context, box)
+
+    seen = {"car_front": [1, 2], "car_sparse": [3, 5], "walker": [1], "sign": [1]}
+    if visibility == "projected":
+        proj = [(t, o, c) for t in times for o, cams in seen.items() for c in cams]
+        _write(root, split, "projected_lidar_box", context, {
+            "key.segment_context_name": pa.array([context] * len(proj), s),
+            "key.frame_timestamp_micros": pa.array([t for t, _, _ in proj], pa.int64()),
+            "key.camera_name": pa.array([c for _, _, c in proj], pa.int8()),
+            "key.laser_object_id": pa.array([o for _, o, _ in proj], s),
+            "[ProjectedLiDARBoxComponent].box.center.x": pa.array([10.0] * len(proj)),
+            "[ProjectedLiDARBoxComponent].box.center.y": pa.array([10.0] * len(proj)),
+            "[ProjectedLiDARBoxComponent].box.size.x": pa.array([5.0] * len(proj)),
+            "[ProjectedLiDARBoxComponent].box.size.y": pa.array([5.0] * len(proj)),
+            "[ProjectedLiDARBoxComponent].type": pa.array([1] * len(proj), pa.int8()),
+        })  # fmt: skip
+    elif visibility == "synced":
+        most = [seen.get(b[0], [0])[0] for _, _, b in entries]
+        _write(root, split, "lidar_camera_synced_box", context, {
+            "key.segment_context_name": pa.array([context] * len(entries), s),
+            "key.frame_timestamp_micros": pa.array([t for t, _, _ in entries], pa.int64()),
+            "key.laser_object_id": pa.array([b[0] for _, _, b in entries], s),
+            "[LiDARCameraSyncedBoxComponent].most_visible_camera_name": pa.array(most, pa.int8()),
+            "[LiDARCameraSyncedBoxComponent].camera_synced_box.heading": pa.array(
+                [b[4] for _, _, b in entries], pa.float64()
+            ),
+        })  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def waymo_root(tmp_path_factory) -> str:
+    """training: ctx_a (projected_lidar_box), ctx_b (lidar_camera_synced_box);
+    validation: ctx_c (neither: the reader projects), 3 frames each."""
+    root = str(tmp_path_factory.mktemp("waymo_v2"))
+    write_context(root, "training", "ctx_a", visibility="projected")
+    write_context(root, "training", "ctx_b", visibility="synced")
+    write_context(root, "validation", "ctx_c", visibility="none", distortion=((0, -0.2),))
+    return root
+
+
+def _source(root, split="train", **kwargs):
+    return W.WaymoSource(root, split, undistort=False, **kwargs)
+
+
+def test_frames_keys_shapes_and_order(waymo_root):
+    source = _source(waymo_root)
+    assert len(source) == 6 and source.scene_ids.tolist() == [0, 0, 0, 1, 1, 1]
+    np.testing.assert_allclose(source.timestamps[:3], [0.0, 0.1, 0.2])
+    frame = source[1]
+    assert frame["images"].shape == (5, 64, 96, 3) and frame["images"].dtype == np.uint8
+    assert frame["lidar2img"].shape == (5, 4, 4) and frame["lidar2img"].dtype == np.float32
+    assert frame["sample_token"] == f"ctx_a:{T0 + 100_000}"
+    # Side cameras (44 rows) are padded below with zeros; the red channel is 40 * camera id.
+    assert np.all(frame["images"][3, 44:] == 0)
+    np.testing.assert_allclose(
+        frame["images"][:, 10, 10, 0].astype(float), [40, 80, 120, 160, 200], atol=8
+    )
+    with pytest.raises(IndexError):
+        source[6]
+
+
+def test_lidar2img_projects_vehicle_points_to_hand_computed_pixels(waymo_root):
+    frame = _source(waymo_root).annotations(0)
+    lidar2img = frame["lidar2img"].astype(np.float64)
+
+    def pixel(cam, point):
+        p = lidar2img[cam] @ np.append(point, 1.0)
+        return p[:2] / p[2], p[2]
+
+    # FRONT at (1.5, 0, 2): a point 20 m ahead, 2 m left, 1 m up is at pinhole
+    # (x right, y down, z forward) = (-2, -1, 20): u = 60 * -0.1 + 48, v = 60 * -0.05 + 32.
+    uv, depth = pixel(0, (21.5, 2.0, 3.0))
+    np.testing.assert_allclose(uv, [42.0, 29.0], atol=1e-9)
+    assert depth == pytest.approx(20.0)
+    # FRONT_LEFT looks 45 deg left: 10 m along its axis is the principal point, 1 m
+    # higher 6 px up, 1 m to its right 6 px right.
+    axis = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0])
+    right = np.array([np.sin(np.pi / 4), -np.cos(np.pi / 4), 0.0])
+    origin = np.array([1.4, 0.2, 2.0])
+    np.testing.assert_allclose(pixel(1, origin + 10 * axis)[0], [48, 32], atol=1e-9)
+    np.testing.assert_allclose(pixel(1, origin + 10 * axis + [0, 0, 1])[0], [48, 26], atol=1e-9)
+    np.testing.assert_allclose(pixel(1, origin + 10 * axis + right)[0], [54, 32], atol=1e-9)
+    # SIDE_RIGHT (principal point row 22): a point 5 m to its right.
+    np.testing.assert_allclose(pixel(4, (1.2, -5.3, 2.0))[0], [48, 22], atol=1e-9)
+
+
+def test_boxes_length_width_velocity_and_bev2global(waymo_root):
+    source = _source(waymo_root)
+    frame = source.annotations(2)
+    # Vehicles only, the one behind the car (no camera) dropped: car_front, car_sparse.
+    assert frame["gt_labels"].tolist() == [0, 0]
+    front = frame["gt_boxes"][0].astype(np.float64)
+    np.testing.assert_allclose(front[:3], [20.0 + 0.2 * 3.0, 2.0 + 0.2 * 0.5, 1.0], atol=1e-6)
+    np.testing.assert_allclose(front[3:7], [2.0, 4.5, 1.6, 0.3], atol=1e-6)  # w, l, h, yaw
+    np.testing.assert_allclose(front[7:9], [3.0, 0.5], atol=1e-6)
+    # The contract: the length axis along (cos yaw, sin yaw).
+    corners = poses.box_corners(front[None, :7])[0, :, :2] - front[:2]
+    along = corners @ np.array([np.cos(0.3), np.sin(0.3)])
+    np.testing.assert_allclose(np.abs(along).max(), 2.25, atol=1e-6)
+    assert frame["gt_num_pts"].tolist() == [120, 3]
+    assert frame["gt_difficulty"].tolist() == [1, 2]  # <= 5 points: LEVEL_2
+    assert frame["gt_num_cams"].tolist() == [2, 2]  # cameras in projected_lidar_box
+    np.testing.assert_allclose(frame["bev2global"], world_from_vehicle(2))
+    np.testing.assert_allclose(frame["ego_translation"], world_from_vehicle(2)[:3, 3])
+    # The relative CAN bus: the motion since the previous frame in this frame's axes.
+    delta = world_from_vehicle(2)[:3, :3].T @ (
+        world_from_vehicle(2)[:3, 3] - world_from_vehicle(1)[:3, 3]
+    )
+    np.testing.assert_allclose(frame["can_bus"][:3], delta, atol=1e-5)
+    assert frame["gt_instance"][0] == source.annotations(0)["gt_instance"][0]
+    # Global position of the box centre through bev2global.
+    centre = frame["bev2global"] @ np.append(front[:3], 1.0)
+    np.testing.assert_allclose(centre[:3], world_from_vehicle(2)[:3, :3] @ front[:3] + [103, 50, 3])
+
+
+def test_visibility_from_each_source_and_all_classes(waymo_root):
+    # ctx_b has lidar_camera_synced_box: the same two vehicles are kept.
+    synced = _source(waymo_root).annotations(3)
+    assert synced["gt_num_pts"].tolist() == [120, 3]
+    # ctx_c has neither component: projection of the corners; the box behind is dropped.
+    projected = _source(waymo_root, "val").annotations(0)
+    assert projected["gt_num_pts"].tolist() == [120, 3]
+    everything = _source(waymo_root, "val", visible_only=False, classes="all").annotations(0)
+    assert everything["gt_labels"].tolist() == [0, 0, 0, 8]  # + car_behind and the walker
+    # car_front: FRONT and FRONT_LEFT (its left corners are 6-10 deg left of the car's
+    # axis, FRONT_LEFT's view starts at 45 - 38.7 = 6.3); car_sparse: FRONT_RIGHT; the
+    # walker (10, -3), 18-19 deg right: FRONT and FRONT_RIGHT.
+    assert everything["gt_num_cams"].tolist() == [2, 0, 1, 2]
+    # The FRONT camera alone sees car_front only.
+    front = _source(waymo_root, "val", cameras=("FRONT",)).annotations(0)
+    assert front["gt_num_pts"].tolist() == [120] and front["lidar2img"].shape == (1, 4, 4)
+
+
+def test_frame_interval_and_the_make_source_branch(waymo_root):
+    config = config_lib.waymo_config("base", ["smoke"])
+    config.data.root = waymo_root
+    config.data.waymo.frame_interval = 2
+    train, val = make_source(config, "train"), make_source(config, "val")
+    assert [t.split(":")[1] for t in train.sample_tokens] == [str(T0), str(T0 + 200_000)] * 2
+    assert len(val) == 3  # eval_frame_interval 1
+    assert config_lib.waymo_config().model.bev_hw == (300, 220)
+
+
+def test_undistortion_matches_geometry_distort(waymo_root):
+    """ctx_c's FRONT camera has k1 = -0.2: the undistorted image at pixel p is the raw
+    image at K distort(K^-1 p), the camera model of bevjax.geometry."""
+    from bevjax import geometry
+
+    K = np.array([[F, 0, CX_FRONT], [0, F, CY_FRONT], [0, 0, 1.0]])
+    D = np.array([-0.2, 0, 0, 0, 0])
+    map_x, map_y = W._undistort_maps(tuple(K.ravel()), tuple(D), (64, 96))
+    v, u = np.mgrid[0:64:7, 0:96:9].astype(np.float64)
+    xy = np.stack([(u - CX_FRONT) / F, (v - CY_FRONT) / F], -1)
+    xy_d = np.asarray(geometry.distort(xy, D, "plumb_bob"), np.float64)
+    np.testing.assert_allclose(map_x[0:64:7, 0:96:9], xy_d[..., 0] * F + CX_FRONT, atol=2e-3)
+    np.testing.assert_allclose(map_y[0:64:7, 0:96:9], xy_d[..., 1] * F + CY_FRONT, atol=2e-3)
+    raw = W.WaymoSource(waymo_root, "val", undistort=False)[0]["images"]
+    fixed = W.WaymoSource(waymo_root, "val", undistort=True)[0]["images"]
+    assert not np.array_equal(raw[0], fixed[0]) and np.array_equal(raw[1], fixed[1])
+
+
+def test_bad_files_name_the_file_and_what_was_expected(tmp_path):
+    with pytest.raises(DataFormatError, match="is not a directory"):
+        W.WaymoSource(str(tmp_path / "nowhere"), "train")
+    root = str(tmp_path / "w")
+    write_context(root, "training", "ctx", frames=2)
+    with pytest.raises(DataFormatError, match="validation/camera_image"):
+        W.WaymoSource(root, "val")
+    lidar = os.path.join(root, "training", "lidar_box", "ctx.parquet")
+    table = pq.read_table(lidar)
+    pq.write_table(table.drop_columns(["[LiDARBoxComponent].box.heading"]), lidar)
+    with pytest.raises(
+        DataFormatError,
+        match=r"lidar_box/ctx.parquet: no column '\[LiDARBoxComponent\].box.heading'",
+    ):
+        W.WaymoSource(root, "train")
+    with open(lidar, "wb") as f:
+        f.write(b"{not parquet}")
+    with pytest.raises(DataFormatError, match="lidar_box/ctx.parquet: not a Parquet file"):
+        W.WaymoSource(root, "train")
+    os.remove(lidar)
+    with pytest.raises(DataFormatError, match="missing Waymo v2 file .*lidar_box/ctx.parquet"):
+        W.WaymoSource(root, "train")
+    with pytest.raises(ValueError, match="unknown Waymo split"):
+        W.WaymoSource(root, "trainval")
+
+
+def test_train_two_steps_then_evaluate_on_the_cli(waymo_root, tmp_path):
+    """The fixture through bevjax.loop (what experiments.train runs) for 2 steps with the
+    smoke model, then experiments.evaluate --checkpoint on the command line: the Waymo
+    table's numbers are printed and written."""
+    from bevjax import loop
+
+    arg = f"5cam,smoke,root={waymo_root}"
+    config = __import__("experiments.configs.table_waymo", fromlist=["x"]).get_config(arg)
+    workdir = str(tmp_path / "run")
+    result = loop.train_and_evaluate(config, workdir)
+    assert result["step"] == 2
+    assert 0.0 <= result["eval"]["waymo/L2/APH@0.5"] <= 1.0
+    assert result["eval"]["waymo/L1/num_gt"] == 3 and result["eval"]["waymo/L2/num_gt"] == 6
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(REPO, ".jax_cache")
+    env["PYTHONPATH"] = os.pathsep.join([REPO, env.get("PYTHONPATH", "")])
+    out = subprocess.run(
+        [sys.executable, "-m", "experiments.evaluate",
+         "--config", f"experiments/configs/table_waymo.py:{arg}",
+         "--checkpoint", os.path.join(workdir, "checkpoints"), "--out_dir", str(tmp_path / "eval")],
+        cwd=REPO, env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "Waymo (vehicle):" in out.stdout and "NDS_dagger" in out.stdout
+    with open(tmp_path / "eval" / "metrics.json") as f:
+        metrics = json.load(f)
+    for key in ("L1/APH@0.5", "L2/APH@0.7", "NDS_dagger", "AP", "ATE", "ASE", "AOE"):
+        assert key in metrics["waymo"]
+    np.testing.assert_allclose(
+        metrics["waymo"]["L2/APH@0.5"], result["eval"]["waymo/L2/APH@0.5"], rtol=1e-6
+    )
