@@ -373,3 +373,72 @@ def test_train_two_steps_then_evaluate_on_the_cli(waymo_root, tmp_path):
     np.testing.assert_allclose(
         metrics["waymo"]["L2/APH@0.5"], result["eval"]["waymo/L2/APH@0.5"], rtol=1e-6
     )
+
+
+def test_table_waymo_rows_and_the_paper_setting():
+    """experiments/configs/table_waymo.py in the sweep's format; every row and option is a
+    valid config, and the base row is the paper's Waymo setting."""
+    from experiments import sweep
+
+    table = sweep.load_table(os.path.join(REPO, "experiments", "configs", "table_waymo.py"))
+    assert set(table.PAPER) == set(table.ROWS) == {"5cam", "front"}
+    for arg in ("5cam", "front", "5cam,tiny,static", "front,nano", "5cam,smoke,root=/x"):
+        config_lib.validate(table.get_config(arg))
+    base = table.get_config("5cam")
+    m, d = base.model, base.data
+    assert (m.bev_hw, m.pc_range[:2], m.pc_range[3:5]) == ((300, 220), (-35, -75), (75, 75))
+    # 0.5 m cells; the ego car at column 70, row 150 (the paper's "(70, 150)").
+    assert (75 - -35) / m.bev_hw[1] == 0.5 and (75 - -75) / m.bev_hw[0] == 0.5
+    assert (0 - -35) / 0.5 == 70 and (0 - -75) / 0.5 == 150
+    assert m.num_cams == 5 and m.num_classes == 1 and d.image_hw == (1280, 1920)
+    assert d.source == "waymo" and d.waymo.frame_interval == 5 and d.waymo.classes == "vehicle"
+    assert base.eval.waymo_metrics and tuple(base.eval.waymo_iou) == (0.5, 0.7)
+    front = table.get_config("front")
+    assert tuple(front.data.waymo.cameras) == ("FRONT",) and front.model.num_cams == 1
+    assert table.get_config("5cam,smoke,root=/x").data.root == "/x"
+    with pytest.raises(ValueError, match="unknown option 'mini'"):
+        table.get_config("5cam,mini")
+
+
+def test_waymo_metrics_levels_heading_and_nds_dagger():
+    """Hand cases: a detection on the LEVEL_2 box ranked first is a false positive for
+    L1 only (AP 1/2: precision 1/2 at full recall), a 90-degree heading error halves APH,
+    and NDS-dagger = (5 AP + (1 - ASE) + (1 - AOE) + 0 for a NaN AVE) / 10."""
+    from bevjax import evaluate as evaluate_lib
+
+    a = [0.0, 0.0, 1.0, 2.0, 4.5, 1.6, 0.0, 0.0, 0.0]
+    b = [20.0, 5.0, 1.0, 2.0, 4.5, 1.6, 0.0, 0.0, 0.0]
+    turned = list(a)
+    turned[6] = np.pi / 2  # the same box turned by 90 degrees: IoU of a 2 x 4.5 cross
+    frame = {
+        "gt_boxes": np.array([a, b, np.zeros(9)]),
+        "gt_labels": np.array([0, 0, -1]),
+        "gt_num_pts": np.array([50, 3, -1]),
+        "gt_difficulty": np.array([1, 2, -1]),
+    }
+    detections = {
+        "boxes": np.array([b, a, turned]),
+        "scores": np.array([0.9, 0.8, 0.1]),
+        "labels": np.array([0, 0, 0]),
+        "valid": np.array([True, True, False]),
+    }
+    nuscenes = {"per_class": {"car": {"AP": 0.4, "ATE": 0.5, "ASE": 0.2, "AOE": 0.1,
+                                      "AVE": float("nan")}}}  # fmt: skip
+    frames = [evaluate_lib.waymo_frame(frame, detections)]
+    out = evaluate_lib.waymo_metrics(frames, nuscenes)
+    assert out["L2/AP@0.7"] == pytest.approx(1.0) and out["L1/AP@0.7"] == pytest.approx(0.5)
+    assert out["L1/num_gt"] == 1 and out["L2/num_gt"] == 2
+    assert out["NDS_dagger"] == pytest.approx((5 * 0.4 + 0.8 + 0.9) / 10)
+    detections["boxes"] = np.array([turned, b, a])
+    detections["valid"] = np.array([True, True, False])
+    out = evaluate_lib.waymo_metrics([evaluate_lib.waymo_frame(frame, detections)], nuscenes)
+    # The turned box overlaps a in a 2 x 2 square: IoU 4 / (9 + 9 - 4) < 0.5: a false
+    # positive; then b is found (recall 1/2 at precision 1/2).
+    assert out["L2/AP@0.5"] == pytest.approx(0.25)
+    detections["boxes"][0] = np.array(a) + [0, 0, 0, 0, 0, 0, np.pi / 2, 0, 0]
+    detections["boxes"][0, 3:5] = [4.5, 2.0]  # the same footprint, heading off by 90 deg
+    detections["valid"] = np.array([True, False, False])
+    out = evaluate_lib.waymo_metrics([evaluate_lib.waymo_frame(frame, detections)], nuscenes)
+    # One true positive of two GT: AP = 1 x 1/2; weighted by heading accuracy 1/2:
+    # precision 1/2 at recall 1/4.
+    assert out["L2/AP@0.7"] == pytest.approx(0.5) and out["L2/APH@0.7"] == pytest.approx(0.125)
