@@ -324,7 +324,12 @@ def test_bad_files_name_the_file_and_what_was_expected(tmp_path):
         W.WaymoSource(root, "val")
     lidar = os.path.join(root, "training", "lidar_box", "ctx.parquet")
     table = pq.read_table(lidar)
-    pq.write_table(table.drop_columns(["[LiDARBoxComponent].box.heading"]), lidar)
+    heading = "[LiDARBoxComponent].box.heading"
+    text = pa.array(["north"] * table.num_rows)
+    pq.write_table(table.set_column(table.schema.get_field_index(heading), heading, text), lidar)
+    with pytest.raises(DataFormatError, match=r"box.heading' is string, expected numbers"):
+        W.WaymoSource(root, "train")
+    pq.write_table(table.drop_columns([heading]), lidar)
     with pytest.raises(
         DataFormatError,
         match=r"lidar_box/ctx.parquet: no column '\[LiDARBoxComponent\].box.heading'",

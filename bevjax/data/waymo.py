@@ -145,11 +145,14 @@ def read_component(path: str, columns: Sequence[str], optional: Sequence[str] = 
 
 def _numbers(table, column: str, path: str) -> np.ndarray:
     """`[R] float64` of a numeric column, nulls as NaN."""
+    import pyarrow as pa
+
     try:
-        values = table.column(column).to_numpy(zero_copy_only=False)
-        return np.asarray(np.where(values == None, np.nan, values), np.float64)  # noqa: E711
-    except (TypeError, ValueError) as e:
-        raise DataFormatError(f"{path}: column {column!r} is not numeric ({e})") from e
+        values = table.column(column).cast(pa.float64())
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as e:
+        kind = table.schema.field(column).type
+        raise DataFormatError(f"{path}: column {column!r} is {kind}, expected numbers") from e
+    return np.asarray(values.to_numpy(zero_copy_only=False), np.float64)
 
 
 def _matrices(table, column: str, path: str) -> np.ndarray:
