@@ -82,6 +82,11 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.heatmap_head = False
     # ... with a velocity branch (L1 at each GT centre cell): the BEV must carry motion.
     m.heatmap_velocity = False
+    # ... whose branch also reads the aligned previous BEV, concatenated with the current
+    # one (BEVDet4D's adjacent-frame fusion, at the velocity branch only; not in the
+    # paper): the motion is then a local displacement between two maps, not something
+    # TSA must first write into the current BEV. Needs heatmap_velocity and temporal.
+    m.velocity_from_history = False
     # Object queries: 'learned' (the paper's table of Q queries and reference points) or
     # 'heatmap' (at the top-Q peaks of the heatmap head, which it needs; not in the paper).
     m.query_init = "learned"
@@ -379,6 +384,13 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
     _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
     _one_of("model.can_bus_mode", m.can_bus_mode, CAN_BUS_MODES)
     _one_of("model.query_init", m.get("query_init", "learned"), QUERY_INITS)
+    if m.get("velocity_from_history", False) and not (
+        m.heatmap_head and m.heatmap_velocity and m.temporal
+    ):
+        raise ValueError(
+            "config.model.velocity_from_history feeds the history to the heatmap head's "
+            "velocity branch: set config.model.heatmap_head, heatmap_velocity and temporal"
+        )
     if m.get("query_init", "learned") == "heatmap" and not m.heatmap_head:
         raise ValueError(
             "config.model.query_init='heatmap' places the object queries at the peaks of "

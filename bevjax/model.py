@@ -97,6 +97,7 @@ class BEVFormer(nn.Module, kw_only=True):
     dropout: float = 0.1
     heatmap_head: bool = False  # auxiliary BEV centre heatmap (training aid, not in the paper)
     heatmap_velocity: bool = False  # ... and a velocity per centre cell
+    velocity_from_history: bool = False  # ... read from the current and the previous BEV
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)
     seg_classes: int = 5
@@ -211,7 +212,11 @@ class BEVFormer(nn.Module, kw_only=True):
         )
         outputs = {"bev": bev.astype(jnp.float32), "diagnostics": diagnostics}
         if with_head:
-            dense = self.heatmap(bev, tuple(self.bev_hw)) if self.heatmap_head else {}
+            dense = {}
+            if self.heatmap_head:
+                # The aligned previous BEV where there is one, zeros elsewhere.
+                previous = jnp.where(history_valid[:, None, None], history, 0.0)
+                dense = self.heatmap(bev, tuple(self.bev_hw), previous)
             if dense:
                 outputs["bev_heatmap"] = dense["logits"]
                 if "velocity" in dense:

@@ -59,6 +59,7 @@ def test_modules_take_keyword_fields_only():
         ({"model.image_hw": None}, r"model\.image_hw must be an \(H, W\) pair, got None"),
         ({"model.query_init": "anchors"}, r"model\.query_init must be one of"),
         ({"model.query_init": "heatmap"}, "heatmap_head=True"),
+        ({"model.velocity_from_history": True}, "heatmap_velocity and temporal"),
     ],
 )
 def test_validate_names_the_fields(change, message):

@@ -156,3 +156,31 @@ def test_heatmap_queries_start_from_the_dense_velocity_at_their_peak():
         atol=1e-5,
     )
     np.testing.assert_allclose(shifted[..., :8], code[..., :8], atol=1e-6)
+
+
+def test_motion_velocity_reads_the_history_locally():
+    """With `velocity_from_history` the velocity branch sees the previous BEV beside the
+    current one: a change of the history at one cell moves the velocity only within the
+    branch's receptive field (+-3 cells: a 3x3 conv, then a 3x3 of dilation 2), leaves the
+    centre logits alone, and no history is the same as a zero history."""
+    from bevjax.nn.heads import BEVHeatmapHead
+
+    h, w, c = 9, 9, 4
+    head = BEVHeatmapHead(num_classes=2, embed_dims=c, heatmap_velocity=True,
+                          velocity_from_history=True)  # fmt: skip
+    rng = np.random.default_rng(0)
+    bev = jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32)
+    history = jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32)
+    variables = head.init(jax.random.key(0), bev, (h, w), history)
+    out = head.apply(variables, bev, (h, w), history)
+    poked = history.at[0, 4 * w + 4].add(10.0)  # example 0, cell (row 4, col 4)
+    moved = head.apply(variables, bev, (h, w), poked)
+    np.testing.assert_array_equal(moved["logits"], out["logits"])
+    changed = np.abs(np.asarray(moved["velocity"] - out["velocity"])).max(-1) > 1e-6
+    rows, cols = np.nonzero(changed[0].reshape(h, w))
+    assert changed[0].any() and not changed[1].any()
+    assert np.abs(rows - 4).max() <= 3 and np.abs(cols - 4).max() <= 3
+    assert np.abs(rows - 4).max() == 3  # the dilated conv reaches 3 cells away
+    none = head.apply(variables, bev, (h, w), None)
+    zero = head.apply(variables, bev, (h, w), jnp.zeros_like(history))
+    np.testing.assert_array_equal(none["velocity"], zero["velocity"])

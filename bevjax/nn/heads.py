@@ -295,10 +295,18 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     num_classes: int = 10
     embed_dims: int = 256
     heatmap_velocity: bool = False
+    velocity_from_history: bool = False
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, bev: jax.Array, bev_hw: tuple[int, int]) -> dict[str, jax.Array]:
+    def __call__(
+        self,
+        bev: jax.Array,
+        bev_hw: tuple[int, int],
+        history: jax.Array | None = None,
+    ) -> dict[str, jax.Array]:
+        """history [B, H*W, C]: the previous BEV aligned on this grid, zeros where there
+        is none (read only with `velocity_from_history`; None counts as zeros)."""
         batch, cells, channels = bev.shape
         height, width = bev_hw
         if cells != height * width:
@@ -320,7 +328,24 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                 "logits", "conv", self.num_classes, nn.initializers.constant(HEATMAP_BIAS_INIT)
             )
         }
-        if self.heatmap_velocity:
+        if self.heatmap_velocity and self.velocity_from_history:
+            # The current and the aligned previous BEV side by side, then a 3x3 conv and a
+            # 3x3 conv of dilation 2: a receptive field of +-3 cells, the displacement of a
+            # 12 m/s object between 0.5 s keyframes on the nano grid (2.05 m cells).
+            previous = jnp.zeros_like(x) if history is None else history.reshape(x.shape)
+            y = jnp.concatenate([x, previous.astype(self.dtype)], axis=-1)
+            y = nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name="motion_conv")(y)
+            y = nn.Conv(
+                self.embed_dims,
+                (3, 3),
+                padding=2,
+                kernel_dilation=2,
+                dtype=self.dtype,
+                name="motion_conv_dilated",
+            )(nn.relu(y))
+            y = nn.Conv(2, (1, 1), dtype=self.dtype, name="velocity")(nn.relu(y))
+            outputs["velocity"] = y.reshape(batch, cells, 2).astype(jnp.float32)
+        elif self.heatmap_velocity:
             outputs["velocity"] = branch("velocity", "velocity_conv", 2)
         return outputs
 
