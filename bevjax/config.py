@@ -96,6 +96,13 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # BEVFormer-S; align_history False is ablation A; offsets_from 'query' is ablation B.
     m.sca = "local"
     m.temporal = True
+    # The view transformer between the FPN and the heads (paper Tables 4, 5): 'bevformer'
+    # (the encoder above), or the paper's baselines 'lss' (Lift-Splat) and 'vpn'
+    # (bevjax/nn/view_transforms.py). Those two are static (temporal=False) and read one
+    # feature level (fpn_levels=1); lss_extra_convs 3x3 convs go before Lift-Splat's
+    # depthnet (the paper's Lift-Splat* has 2, the official Lift-Splat none).
+    m.encoder = "bevformer"
+    m.lss_extra_convs = 0
     m.align_history = True
     m.offsets_from = "query_and_history"
     # Hit queries per (sample, camera) kept by spatial cross-attention; more are dropped
@@ -329,6 +336,10 @@ QUERY_INITS = ("learned", "heatmap")
 DTYPES = ("float32", "bfloat16")
 SCA_MODES = ("local", "points", "global")
 OFFSETS_FROM = ("query_and_history", "query")
+ENCODERS = ("bevformer", "lss", "vpn")
+# VPN's second MLP layer has (H*W)^2 weights per camera: above 100x100 cells (1e8 per
+# camera) it does not fit in memory; the paper runs it at 50x50.
+VPN_MAX_BEV_CELLS = 100 * 100
 
 
 def _one_of(name: str, value: Any, choices: Sequence[Any]) -> None:
@@ -374,11 +385,40 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
             f"config.model.embed_dims ({m.embed_dims}) must be divisible by num_heads "
             f"({m.num_heads})"
         )
+    _validate_encoder(m)
     if m.history_alignment == "reference" and m.can_bus_mode != "reference":
         raise ValueError(
             "config.model.history_alignment='reference' reads the official can_bus (world "
             "translation delta, absolute yaw, yaw delta in degrees): set "
             "config.model.can_bus_mode='reference' too"
+        )
+
+
+def _validate_encoder(m: ml_collections.ConfigDict) -> None:
+    """model.encoder and the fields the Lift-Splat / VPN baselines need."""
+    encoder = m.get("encoder", "bevformer")
+    _one_of("model.encoder", encoder, ENCODERS)
+    extra = m.get("lss_extra_convs", 0)
+    if isinstance(extra, bool) or not isinstance(extra, numbers.Integral) or extra < 0:
+        raise ValueError(f"config.model.lss_extra_convs must be an integer >= 0, got {extra!r}")
+    if encoder == "bevformer":
+        return
+    if m.temporal:
+        raise ValueError(
+            f"config.model.encoder={encoder!r} is a static model (no temporal self-attention "
+            "over the history BEV): set config.model.temporal=False"
+        )
+    if m.fpn_levels != 1:
+        raise ValueError(
+            f"config.model.encoder={encoder!r} reads one feature level: set "
+            f"config.model.fpn_levels=1 (got {m.fpn_levels}; e.g. backbone_out_indices=(3,))"
+        )
+    cells = m.bev_hw[0] * m.bev_hw[1]
+    if encoder == "vpn" and cells > VPN_MAX_BEV_CELLS:
+        raise ValueError(
+            f"config.model.encoder='vpn' with bev_hw={tuple(m.bev_hw)}: its MLP has "
+            f"(H*W)^2 = {cells * cells:.2g} weights per camera; use at most "
+            f"{VPN_MAX_BEV_CELLS} cells (the paper's VPN* runs at 50x50)"
         )
 
 

@@ -28,6 +28,7 @@ from bevjax.nn.backbone import build_backbone
 from bevjax.nn.encoder import BEVEncoder
 from bevjax.nn.heads import BEVHeatmapHead, BEVSegmentationHead, DetectionHead
 from bevjax.nn.neck import FPN
+from bevjax.nn.view_transforms import VIEW_TRANSFORMS
 
 # The frame keys the model reads (others, e.g. gt_boxes or sample_token, are ignored).
 FRAME_KEYS = ("images", "lidar2img", "bev2global", "can_bus", "timestamp", "scene_id")
@@ -103,6 +104,10 @@ class BEVFormer(nn.Module, kw_only=True):
     seg_layers: int = 2
     sca_offset_init_scale: float = 1.0
     legacy_shift: bool = False  # 2022 release: both TSA halves shifted (reference alignment)
+    # The view transformer: 'bevformer' | 'lss' | 'vpn' (bevjax.nn.view_transforms; those
+    # two static, on one feature level). Its submodule is `self.bev_encoder`.
+    encoder: str = "bevformer"
+    lss_extra_convs: int = 0
     dtype: Any = jnp.float32  # build_model: config.model.dtype ('float32' | 'bfloat16')
 
     def setup(self):
@@ -118,7 +123,12 @@ class BEVFormer(nn.Module, kw_only=True):
         )
         self.neck = FPN(out_channels=self.embed_dims, num_outs=self.fpn_levels, dtype=self.dtype)
         # Each part takes the fields it shares with this module, by name (bevjax.nn).
-        self.encoder = BEVEncoder(**shared_fields(BEVEncoder, self))
+        # The view transformer: parameters under 'encoder' whichever it is, same call.
+        encoders = {"bevformer": BEVEncoder, **VIEW_TRANSFORMS}
+        if self.encoder not in encoders:
+            raise ValueError(f"encoder must be one of {tuple(encoders)}, got {self.encoder!r}")
+        encoder_cls = encoders[self.encoder]
+        self.bev_encoder = encoder_cls(**shared_fields(encoder_cls, self), name="encoder")
         self.head = DetectionHead(**shared_fields(DetectionHead, self))
         if self.seg_head:
             self.segmentation = BEVSegmentationHead(**shared_fields(BEVSegmentationHead, self))
@@ -172,7 +182,7 @@ class BEVFormer(nn.Module, kw_only=True):
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """The BEV encoder alone on given FPN levels [B, N, h_l, w_l, C]: a public entry
         point for callers with their own image features (and the reference head)."""
-        return self.encoder(
+        return self.bev_encoder(
             features, lidar2img, can_bus, history, history_valid, history_shift, not train
         )
 
@@ -435,7 +445,8 @@ def frame_step(
     frame: batched [B, ...] FRAME_KEYS (see DESIGN.md). The history is used where
     `scene_continues`, warped onto the current grid by `geometry.align_history` (or as is,
     `align_history=False`); elsewhere each encoder layer uses its own query. With
-    `temporal=False` (BEVFormer-S) the state is ignored.
+    `temporal=False` (BEVFormer-S, and the static Lift-Splat / VPN encoders, which
+    config.validate_model requires it of) the state is ignored.
 
     Returns outputs {'cls_logits' [L, B, K, 10], 'box_code' [L, B, K, 10] (SPEC 3 code,
     centres in metres), 'bev' [B, Q, C], 'diagnostics' {'sca_overflow', 'sca_hit_pairs',
