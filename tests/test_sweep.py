@@ -7,7 +7,7 @@ import os
 import pytest
 
 from bevjax import config as config_lib
-from bevjax import constants
+from bevjax import constants, model
 from experiments import sweep
 
 TABLES = "experiments/configs"
@@ -66,10 +66,78 @@ def test_frame_rows_and_encoder_rows():
         "model.fpn_levels": 1,
         "model.bev_hw": (100, 100),
     }
+    single_scale = {"model.backbone_out_indices": (3,), "model.fpn_levels": 1}
+    assert row_changes(encoders, "vpn") == {
+        **static,
+        **single_scale,
+        "model.encoder": "vpn",
+        "model.bev_hw": (50, 50),  # the paper's VPN* grid (appendix)
+    }
+    assert row_changes(encoders, "lss") == {
+        **static,
+        **single_scale,
+        "model.encoder": "lss",
+        "model.lss_extra_convs": 2,  # Lift-Splat*: +2 convs in the camera encoder
+    }
+    static_synthetic = row_changes(frames, "1", ["synthetic"])
+    assert row_changes(encoders, "vpn", ["synthetic"]) == {
+        **static_synthetic,
+        "model.encoder": "vpn",
+    }
     with pytest.raises(ValueError, match="unknown row"):
         encoders.get_config("deformable")
     with pytest.raises(ValueError, match="unknown option 'fast'"):
         encoders.get_config("local,fast")
+
+
+def test_segmentation_table_rows_change_encoder_and_heads():
+    """Table 4: METHOD_TASK rows, the method as Table 5's rows (or BEVFormer-S / the
+    default), the task the heads and losses; every row on every world validates."""
+    table = sweep.load_table(f"{TABLES}/table_seg.py")
+    encoders = sweep.load_table(f"{TABLES}/table_encoders.py")
+    frames = sweep.load_table(f"{TABLES}/table_frames.py")
+    assert len(table.ROWS) == 12 and set(table.PAPER) == set(table.ROWS)
+    assert table.PAPER["bevformer_joint"] == pytest.approx(
+        {
+            "NDS": 0.520,
+            "mAP": 0.412,
+            "IoU_car": 0.468,
+            "IoU_vehicles": 0.467,
+            "IoU_road": 0.775,
+            "IoU_lane": 0.239,
+        }
+    )
+    seg_only = {
+        "model.seg_head": True,
+        "train.loss.cls_weight": 0.0,
+        "train.loss.box_weight": 0.0,
+        "train.loss.heatmap_weight": 0.0,
+        "train.loss.heatmap_velocity_weight": 0.0,
+    }
+    tasks = {"det": {}, "joint": {"model.seg_head": True}, "seg": seg_only}  # base: no seg
+    methods = {
+        "bevformer": {},
+        "static": row_changes(frames, "1"),
+        "vpn": row_changes(encoders, "vpn"),
+        "lss": row_changes(encoders, "lss"),
+    }
+    for method, method_changes in methods.items():
+        for task, task_changes in tasks.items():
+            row = f"{method}_{task}"
+            assert row_changes(table, row) == {**method_changes, **task_changes}, row
+    # nano on the synthetic world already has the segmentation head.
+    assert row_changes(table, "lss_det", ["synthetic"]) == {
+        **row_changes(encoders, "lss", ["synthetic"]),
+        "model.seg_head": False,
+    }
+    assert row_changes(table, "bevformer_joint", ["synthetic"]) == {}
+    for options in ([], ["synthetic"], ["smoke"], ["tiny"]):
+        for row in table.ROWS:
+            config = table.get_config(",".join([row, *options]))
+            config_lib.validate(config)
+            assert model.build_model(config).encoder == config.model.encoder
+    for row in encoders.ROWS:
+        config_lib.validate(encoders.get_config(row))
 
 
 def test_overrides_are_typed_and_checked():
