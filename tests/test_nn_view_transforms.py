@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import mini
 import numpy as np
+import optax
 import pytest
 
 from bevjax import config as config_lib
@@ -181,9 +182,10 @@ def _encoder(name):
 
 
 @pytest.mark.parametrize("name", ["lss", "vpn"])
-def test_encoder_shapes_batch_independence_and_gradients(name, rng):
-    """bev [B, H*W, C] per example as if alone (two different rigs), and a gradient on
-    every parameter."""
+def test_encoder_shapes_and_batch_independence(name, rng):
+    """bev [B, H*W, C]; changing one example (its features and its rig) changes only its
+    own BEV, swapping the examples swaps the BEVs (one compiled forward for all three;
+    the gradients are checked through the whole model below)."""
     module = _encoder(name)
     rig = nuscenes_like_rig(64 / 1600)["ego2img"]
     turned = rig.copy()
@@ -191,26 +193,22 @@ def test_encoder_shapes_batch_independence_and_gradients(name, rng):
     lidar2img = np.stack([rig, turned]).astype(np.float32)
     features = rng.normal(size=(2, 6, 4, 8, 16)).astype(np.float32)
     ignored = (jnp.zeros((2, 18)), jnp.zeros((2, 36, 16)), jnp.zeros((2,), bool))
-
-    def run(params, feats, l2i):
-        return module.apply({"params": params}, [feats], l2i, *(x[: len(l2i)] for x in ignored))
-
     params = jax.jit(module.init)(jax.random.key(0), [features], lidar2img, *ignored)["params"]
-    apply = jax.jit(run)
-    bev, diagnostics = apply(params, features, lidar2img)
+    forward = jax.jit(lambda f, l2i: module.apply({"params": params}, [f], l2i, *ignored))
+    bev, diagnostics = forward(features, lidar2img)
     assert bev.shape == (2, 36, 16) and bev.dtype == jnp.float32
     assert set(diagnostics) >= {"sca_overflow", "sca_hit_pairs"}
-    for b in range(2):
-        alone, _ = apply(params, features[b : b + 1], lidar2img[b : b + 1])
-        np.testing.assert_allclose(np.asarray(alone[0]), np.asarray(bev[b]), rtol=1e-5, atol=1e-5)
     assert float(jnp.abs(bev[0] - bev[1]).max()) > 1e-3
     if name == "lss":
         assert bool(np.all(np.asarray(diagnostics["lss_points_in_grid"]) > 0))
-
-    weights = jnp.asarray(rng.normal(size=bev.shape), jnp.float32)
-    grads = jax.grad(lambda p: jnp.sum(run(p, features, lidar2img)[0] * weights))(params)
-    for path, g in jax.tree_util.tree_leaves_with_path(grads):
-        assert float(jnp.abs(g).max()) > 0, jax.tree_util.keystr(path)
+    changed_features, changed_rigs = features.copy(), lidar2img.copy()
+    changed_features[1] = rng.normal(size=features.shape[1:])
+    changed_rigs[1] = rig
+    changed, _ = forward(changed_features, changed_rigs)
+    np.testing.assert_allclose(np.asarray(changed[0]), np.asarray(bev[0]), rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(changed[1] - bev[1]).max()) > 1e-3
+    swapped, _ = forward(features[::-1], lidar2img[::-1])
+    np.testing.assert_allclose(np.asarray(swapped), np.asarray(bev)[::-1], rtol=1e-5, atol=1e-5)
 
 
 def test_encoders_take_their_fields_from_the_model_by_name():
@@ -241,27 +239,33 @@ def test_config_validates_the_encoder():
 
 @pytest.mark.parametrize("name", ["lss", "vpn"])
 def test_one_train_step_of_the_model_with_each_encoder(name, rng):
-    """The same heads (detection + segmentation), losses and train step behind the
-    encoder: a finite loss, and the encoder's parameters move."""
+    """The same detection head, losses and train step behind the encoder: a finite loss,
+    a gradient on every parameter of the encoder (the optimiser chain's first link keeps
+    the gradients as its state), and the parameters move."""
     batch = 2
     config = mini.mini_config(
         encoder=name,
         temporal=False,
         lss_extra_convs=1,
         image_hw=(32, 64),
-        cnn_widths=(8, 8, 16, 16),
+        cnn_widths=(8,),  # the stem conv alone, stride 2: 16x32 features
         embed_dims=16,
         ffn_dims=32,
         bev_hw=(6, 6),
         num_queries=12,
         sca_capacity=0,
-        seg_head=True,
-        seg_layers=1,
+        seg_head=False,  # the heads read the BEV alike whatever made it; compiles 2x faster
     )
     config.train.batch_size, config.train.warmup_steps = batch, 1
     config.parallel.num_devices = 1
     variables = predict.init_params(config, 0)
-    tx = train.make_optimizer(config, model.param_labels(variables["params"]))
+    record_gradients = optax.GradientTransformation(
+        init=lambda params: jax.tree.map(jnp.zeros_like, params),
+        update=lambda updates, state, params=None: (updates, updates),
+    )
+    tx = optax.chain(
+        record_gradients, train.make_optimizer(config, model.param_labels(variables["params"]))
+    )
     rig = nuscenes_like_rig(64 / 1600)["ego2img"]
     boxes = np.zeros((batch, 1, 4, 9), np.float32)
     boxes[:, :, :2, 0:2] = rng.uniform(-30, 30, (batch, 1, 2, 2))
@@ -277,7 +281,6 @@ def test_one_train_step_of_the_model_with_each_encoder(name, rng):
         "scene_id": np.arange(batch, dtype=np.int32)[:, None],
         "gt_boxes": boxes,
         "gt_labels": labels,
-        "gt_seg": rng.integers(0, 2, (batch, 1, 5, 6, 6), dtype=np.uint8),
     }
     mesh = train.make_mesh(config)
     step = train.make_train_step(config, tx, mesh)
@@ -286,8 +289,11 @@ def test_one_train_step_of_the_model_with_each_encoder(name, rng):
     state, metrics = step(
         train.place_state(state, mesh, "jit"), train.shard_batch(clips, mesh, "jit")
     )
-    assert np.isfinite(float(metrics["loss"])) and float(metrics["loss_seg"]) > 0
+    assert np.isfinite(float(metrics["loss"])) and float(metrics["loss_cls"]) > 0
     assert bool(metrics["finite"])
+    gradients = state.opt_state[0]["encoder"]
+    for path, g in jax.tree_util.tree_leaves_with_path(gradients):
+        assert float(jnp.abs(g).max()) > 0, f"no gradient at encoder{jax.tree_util.keystr(path)}"
     moved = jax.tree.map(
         lambda a, b: float(np.abs(np.asarray(a) - b).max()), state.params["encoder"], before
     )
