@@ -96,6 +96,8 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # BEVFormer-S; align_history False is ablation A; offsets_from 'query' is ablation B.
     m.sca = "local"
     m.temporal = True
+    m.align_history = True
+    m.offsets_from = "query_and_history"
     # The view transformer between the FPN and the heads (paper Tables 4, 5): 'bevformer'
     # (the encoder above), or the paper's baselines 'lss' (Lift-Splat) and 'vpn'
     # (bevjax/nn/view_transforms.py). Those two are static (temporal=False) and read one
@@ -103,8 +105,6 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # depthnet (the paper's Lift-Splat* has 2, the official Lift-Splat none).
     m.encoder = "bevformer"
     m.lss_extra_convs = 0
-    m.align_history = True
-    m.offsets_from = "query_and_history"
     # Hit queries per (sample, camera) kept by spatial cross-attention; more are dropped
     # and counted in outputs['diagnostics']['sca_overflow']. 0 = dense masked form.
     # Default H*W / 2: the busiest camera of the nuScenes-like rig (CAM_BACK) hits 25 % of
