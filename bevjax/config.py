@@ -87,6 +87,9 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # paper): the motion is then a local displacement between two maps, not something
     # TSA must first write into the current BEV. Needs heatmap_velocity and temporal.
     m.velocity_from_history = False
+    # ... and with velocity_detached, that branch's inputs are under stop_gradient: the
+    # velocity loss trains the branch, not the BEV that detection reads.
+    m.velocity_detached = False
     # Object queries: 'learned' (the paper's table of Q queries and reference points) or
     # 'heatmap' (at the top-Q peaks of the heatmap head, which it needs; not in the paper).
     m.query_init = "learned"
@@ -395,6 +398,11 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
     _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
     _one_of("model.can_bus_mode", m.can_bus_mode, CAN_BUS_MODES)
     _one_of("model.query_init", m.get("query_init", "learned"), QUERY_INITS)
+    if m.get("velocity_detached", False) and not m.get("velocity_from_history", False):
+        raise ValueError(
+            "config.model.velocity_detached applies to the history-reading velocity branch: "
+            "set config.model.velocity_from_history=True"
+        )
     if m.get("velocity_from_history", False) and not (
         m.heatmap_head and m.heatmap_velocity and m.temporal
     ):

@@ -99,6 +99,7 @@ class BEVFormer(nn.Module, kw_only=True):
     heatmap_head: bool = False  # auxiliary BEV centre heatmap (training aid, not in the paper)
     heatmap_velocity: bool = False  # ... and a velocity per centre cell
     velocity_from_history: bool = False  # ... read from the current and the previous BEV
+    velocity_detached: bool = False  # ... whose loss does not train the BEV
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)
     seg_classes: int = 5

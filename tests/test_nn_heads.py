@@ -184,3 +184,26 @@ def test_motion_velocity_reads_the_history_locally():
     none = head.apply(variables, bev, (h, w), None)
     zero = head.apply(variables, bev, (h, w), jnp.zeros_like(history))
     np.testing.assert_array_equal(none["velocity"], zero["velocity"])
+
+
+def test_detached_motion_velocity_does_not_train_the_bev():
+    """`velocity_detached`: the velocity branch's loss reaches its own weights but neither
+    the BEV nor the history; the centre logits still train the BEV."""
+    from bevjax.nn.heads import BEVHeatmapHead
+
+    h, w, c = 4, 4, 4
+    head = BEVHeatmapHead(num_classes=2, embed_dims=c, heatmap_velocity=True,
+                          velocity_from_history=True, velocity_detached=True)  # fmt: skip
+    rng = np.random.default_rng(0)
+    bev = jnp.asarray(rng.normal(size=(1, h * w, c)), jnp.float32)
+    history = jnp.asarray(rng.normal(size=(1, h * w, c)), jnp.float32)
+    variables = head.init(jax.random.key(0), bev, (h, w), history)
+
+    def part(key, params, bev, history):
+        return head.apply({"params": params}, bev, (h, w), history)[key].sum()
+
+    params = variables["params"]
+    g_params, g_bev, g_hist = jax.grad(part, argnums=(1, 2, 3))("velocity", params, bev, history)
+    assert not np.asarray(g_bev).any() and not np.asarray(g_hist).any()
+    assert np.asarray(g_params["motion_conv"]["kernel"]).any()
+    assert np.asarray(jax.grad(part, argnums=2)("logits", params, bev, history)).any()

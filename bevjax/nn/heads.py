@@ -296,6 +296,9 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     embed_dims: int = 256
     heatmap_velocity: bool = False
     velocity_from_history: bool = False
+    # The velocity branch's inputs under stop_gradient: its loss then trains the branch
+    # only, not the BEV the detection reads.
+    velocity_detached: bool = False
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
@@ -334,6 +337,8 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             # 12 m/s object between 0.5 s keyframes on the nano grid (2.05 m cells).
             previous = jnp.zeros_like(x) if history is None else history.reshape(x.shape)
             y = jnp.concatenate([x, previous.astype(self.dtype)], axis=-1)
+            if self.velocity_detached:
+                y = jax.lax.stop_gradient(y)
             y = nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name="motion_conv")(y)
             y = nn.Conv(
                 self.embed_dims,
