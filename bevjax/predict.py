@@ -15,7 +15,8 @@ MCAP log and writes the detections as one.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -189,6 +190,28 @@ def validate_state(state: BEVState, config: ml_collections.ConfigDict, batch: in
             )
 
 
+def _predict_frame(
+    variables: dict[str, Any],
+    state: BEVState,
+    frame: dict[str, Any],
+    config: ml_collections.ConfigDict,
+) -> tuple[Detections, BEVState]:
+    """The traced body of `predict` (shared by `make_predict_fn` and `export_predict`)."""
+    m = config.model
+    outputs, new_state = model_lib.frame_step(variables, state, frame, config=config, train=False)
+    detections = decode_detections(
+        outputs["cls_logits"][-1],
+        outputs["box_code"][-1],
+        int(m.max_detections),
+        tuple(m.post_center_range),
+    )
+    if "seg_logits" in outputs:  # the map segmentation head: last layer's masks
+        height, width = m.bev_hw
+        logits = outputs["seg_logits"][-1]
+        detections["seg"] = jax.nn.sigmoid(logits).reshape(*logits.shape[:2], height, width)
+    return detections, new_state
+
+
 def make_predict_fn(
     config: ml_collections.ConfigDict,
 ) -> Callable[[dict[str, Any], BEVState, dict[str, Any]], tuple[Detections, BEVState]]:
@@ -199,23 +222,9 @@ def make_predict_fn(
     `config.model.seg_head` also seg [B, S, H, W] float32, the BEV map probabilities
     (`bevjax.constants.SEG_CLASSES`; row = y, column = x of the BEV frame).
     """
-    m = config.model
 
     def predict_jit(variables, state, frame):
-        outputs, new_state = model_lib.frame_step(
-            variables, state, frame, config=config, train=False
-        )
-        detections = decode_detections(
-            outputs["cls_logits"][-1],
-            outputs["box_code"][-1],
-            int(m.max_detections),
-            tuple(m.post_center_range),
-        )
-        if "seg_logits" in outputs:  # the map segmentation head: last layer's masks
-            height, width = m.bev_hw
-            logits = outputs["seg_logits"][-1]
-            detections["seg"] = jax.nn.sigmoid(logits).reshape(*logits.shape[:2], height, width)
-        return detections, new_state
+        return _predict_frame(variables, state, frame, config)
 
     jitted = jax.jit(predict_jit)
 
@@ -325,3 +334,179 @@ def _predict_into(writer, source, config, variables, score_threshold) -> tuple[i
         )
         boxes_written += int(keep.sum())
     return boxes_written, latencies
+
+
+# ---------------------------------------------------------------------------- export
+# A serving artifact of the one-frame predict that runs without this package:
+# `jax.export` of the jitted frame step, called as
+#   detections, state = exported.call(params, state, frame)
+# with plain dicts only (no BEVState, no Flax), so a server needs jax and numpy alone
+# (scripts/run_exported.py). The parameters are an argument, not constants: the artifact
+# stays small (MiB of StableHLO, not the weights) and the weights can be swapped.
+EXPORT_FORMAT = "bevjax-exported-predict/1"
+EXPORT_ARTIFACT = "predict.jaxexport"  # Exported.serialize() bytes
+EXPORT_PARAMS = "params.npz"  # flat {"params/encoder/.../kernel": array}
+EXPORT_STATE = "initial_state.npz"  # the empty history state {field: array}
+EXPORT_MANIFEST = "predict.json"  # names, shapes, dtypes of every input and output
+# Device dtypes of the frame keys (`model_inputs`: floats narrowed to float32).
+FRAME_DTYPES = {
+    "images": np.uint8,
+    "lidar2img": np.float32,
+    "bev2global": np.float32,
+    "can_bus": np.float32,
+    "timestamp": np.float32,
+    "scene_id": np.int32,
+}
+
+
+def flatten_variables(variables: Mapping[str, Any]) -> dict[str, Any]:
+    """Nested variables {'params': {...}, 'batch_stats': {...}} -> {"params/a/b": leaf}
+    (leaves as they are: arrays, or ShapeDtypeStructs of abstract variables)."""
+    flat = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(variables)[0]:
+        names = [str(getattr(k, "key", k)) for k in path]
+        if any("/" in name for name in names):
+            raise ValueError(f"variable {names} has a name containing '/'")
+        flat["/".join(names)] = leaf
+    return flat
+
+
+def unflatten_variables(flat: Mapping[str, Any]) -> dict[str, Any]:
+    """Inverse of `flatten_variables` (values kept as given, arrays or tracers)."""
+    nested: dict[str, Any] = {}
+    for path, value in flat.items():
+        *parents, leaf = path.split("/")
+        node = nested
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = value
+    return nested
+
+
+def state_to_dict(state: BEVState) -> dict[str, Any]:
+    """BEVState -> {field: array} (the exported predict's state layout)."""
+    return {f.name: getattr(state, f.name) for f in dataclasses.fields(BEVState)}
+
+
+def state_from_dict(fields: Mapping[str, Any]) -> BEVState:
+    """{field: array} -> BEVState; a missing or unknown field raises naming it."""
+    names = [f.name for f in dataclasses.fields(BEVState)]
+    if sorted(fields) != sorted(names):
+        raise KeyError(f"state fields {sorted(fields)} != BEVState fields {sorted(names)}")
+    return BEVState(**{name: fields[name] for name in names})
+
+
+def _abstract(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.result_type(x)), tree)
+
+
+def export_predict(
+    config: ml_collections.ConfigDict,
+    variables: Mapping[str, Any],
+    batch_size: int = 1,
+    *,
+    platforms: Sequence[str] | None = None,
+) -> jax.export.Exported:
+    """`jax.export` of the jitted one-frame predict for `batch_size` streams.
+
+    The exported function is `(params, state, frame) -> (detections, state')` on plain
+    dicts: params {"params/.../kernel": array} (`flatten_variables(variables)`), state
+    {field: array} (`state_to_dict(init_state(config, batch_size))`), frame the batched
+    FRAME_KEYS in FRAME_DTYPES (images [B, N, H, W, 3] uint8, ...), detections as from
+    `make_predict_fn`. `variables` may be abstract (`jax.eval_shape` of init_params): only
+    shapes and dtypes are read. `platforms` e.g. ('cpu', 'cuda') lowers for each (the
+    artifact then picks the caller's platform); None = the default backend.
+    The frame's values are not checked inside the artifact: `validate_frame` first.
+    """
+    if batch_size < 1:
+        raise ValueError(f"export_predict: batch_size must be >= 1, got {batch_size}")
+
+    def predict_flat(params, state, frame):
+        detections, new_state = _predict_frame(
+            unflatten_variables(params), state_from_dict(state), frame, config
+        )
+        return detections, state_to_dict(new_state)
+
+    params = _abstract(flatten_variables(variables))
+    state = _abstract(state_to_dict(init_state(config, batch_size)))
+    frame = {
+        key: jax.ShapeDtypeStruct(shape, FRAME_DTYPES[key])
+        for key, shape in _expected_shapes(config, batch_size).items()
+    }
+    kwargs = {} if platforms is None else {"platforms": tuple(platforms)}
+    return jax.export.export(jax.jit(predict_flat), **kwargs)(params, state, frame)
+
+
+def _spec(tree: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    return {
+        key: {"shape": list(np.shape(value)), "dtype": np.dtype(jnp.result_type(value)).name}
+        for key, value in tree.items()
+    }
+
+
+def save_exported_predict(
+    out_dir: str,
+    config: ml_collections.ConfigDict,
+    variables: Mapping[str, Any],
+    batch_size: int = 1,
+    *,
+    platforms: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Write the serving artifact of `export_predict` to `out_dir`:
+
+      predict.jaxexport   `Exported.serialize()` (load: `jax.export.deserialize(bytes)`)
+      params.npz          the flat parameters (`flatten_variables`), np.load-able
+      initial_state.npz   the empty history state for `batch_size` streams
+      predict.json        format, batch size, platforms, and name -> shape / dtype of the
+                          params, state, frame and detections; class names; the model's
+                          image, BEV and camera sizes
+
+    Returns the manifest (the JSON's content).
+    """
+    import json
+    import os
+
+    from bevjax.data.common import CLASS_NAMES
+
+    exported = export_predict(config, variables, batch_size, platforms=platforms)
+    params = {k: np.asarray(v) for k, v in flatten_variables(variables).items()}
+    for name, value in params.items():
+        if value.dtype.kind not in "fiub":  # bfloat16 would not survive np.savez
+            raise ValueError(f"parameter {name} has dtype {value.dtype}: export needs float32")
+    state = {k: np.asarray(v) for k, v in state_to_dict(init_state(config, batch_size)).items()}
+    detections_tree = jax.tree.unflatten(exported.out_tree, exported.out_avals)[0]
+    m = config.model
+    manifest = {
+        "format": EXPORT_FORMAT,
+        "call": "detections, state = jax.export.deserialize(bytes).call(params, state, frame)",
+        "artifact": EXPORT_ARTIFACT,
+        "params_file": EXPORT_PARAMS,
+        "initial_state_file": EXPORT_STATE,
+        "batch_size": batch_size,
+        "platforms": list(exported.platforms),
+        "jax_version": jax.__version__,
+        "model": {
+            "image_hw": list(m.image_hw),
+            "bev_hw": list(m.bev_hw),
+            "num_cams": int(m.num_cams),
+            "max_detections": int(m.max_detections),
+            "class_names": list(CLASS_NAMES),
+        },
+        "frame": _spec(
+            {
+                k: jax.ShapeDtypeStruct(s, FRAME_DTYPES[k])
+                for k, s in _expected_shapes(config, batch_size).items()
+            }
+        ),
+        "state": _spec(state),
+        "detections": _spec(detections_tree),
+        "num_params": len(params),
+    }
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, EXPORT_ARTIFACT), "wb") as f:
+        f.write(exported.serialize())
+    np.savez(os.path.join(out_dir, EXPORT_PARAMS), **params)
+    np.savez_compressed(os.path.join(out_dir, EXPORT_STATE), **state)
+    with open(os.path.join(out_dir, EXPORT_MANIFEST), "w") as f:
+        json.dump(manifest, f, indent=1)
+    return manifest
