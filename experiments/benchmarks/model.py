@@ -67,7 +67,9 @@ def _inputs(config, rng):
     strides = (8, 16, 32, 64) if m.fpn_levels == 4 else (32,)
     features = [
         jnp.asarray(
-            rng.normal(size=(1, m.num_cams, math.ceil(height / s), math.ceil(width / s), 256)),
+            rng.normal(
+                size=(1, m.num_cams, math.ceil(height / s), math.ceil(width / s), m.embed_dims)
+            ),
             jnp.float32,
         )
         for s in strides
@@ -75,8 +77,38 @@ def _inputs(config, rng):
     rig = poses.nuscenes_like_rig(width / 1600)
     lidar2img = jnp.asarray(rig["ego2img"][None], jnp.float32)
     num_query = m.bev_hw[0] * m.bev_hw[1]
-    history = jnp.asarray(rng.normal(size=(1, num_query, 256)), jnp.float32)
+    history = jnp.asarray(rng.normal(size=(1, num_query, m.embed_dims)), jnp.float32)
     return features, lidar2img, jnp.zeros((1, 18), jnp.float32), history, jnp.ones((1,), bool)
+
+
+def encoder_latency(config, reps: int, rng: np.random.Generator) -> dict[str, float]:
+    """The jitted BEV encoder of `config` (TSA + SCA layers, valid history) on random FPN
+    features: {'ms' fastest of `reps` runs after the compiling one, 'compile_s',
+    'overflow' SCA hit queries beyond capacity}."""
+    model: BEVFormer = build_model(config)
+    inputs = _inputs(config, rng)
+    variables = jax.jit(lambda key, *a: model.init(key, *a, method=BEVFormer.encode_bev))(
+        jax.random.key(0), *inputs
+    )
+
+    @jax.jit
+    def forward(variables, *a):
+        return model.apply(variables, *a, method=BEVFormer.encode_bev)
+
+    start = time.perf_counter()
+    bev, diagnostics = forward(variables, *inputs)
+    jax.block_until_ready(bev)
+    compile_s = time.perf_counter() - start
+    times = []
+    for _ in range(max(reps, 1)):
+        start = time.perf_counter()
+        jax.block_until_ready(forward(variables, *inputs)[0])
+        times.append(time.perf_counter() - start)
+    return {
+        "ms": 1e3 * min(times),
+        "compile_s": compile_s,
+        "overflow": int(diagnostics["sca_overflow"][0]),
+    }
 
 
 def main():
@@ -93,28 +125,11 @@ def main():
     rng = np.random.default_rng(0)
     for name in flags_.model_configs:
         config = _row_config(name, image_hw)
-        model: BEVFormer = build_model(config)
-        inputs = _inputs(config, rng)
-        variables = jax.jit(
-            lambda key, *a, model=model: model.init(key, *a, method=BEVFormer.encode_bev)
-        )(jax.random.key(0), *inputs)
-
-        @jax.jit
-        def forward(variables, *a, model=model):
-            return model.apply(variables, *a, method=BEVFormer.encode_bev)
-
-        start = time.perf_counter()
-        bev, diagnostics = forward(variables, *inputs)
-        jax.block_until_ready(bev)
-        compile_s = time.perf_counter() - start
-        times = []
-        for _ in range(flags_.model_reps):
-            start = time.perf_counter()
-            jax.block_until_ready(forward(variables, *inputs)[0])
-            times.append(time.perf_counter() - start)
-        overflow = int(diagnostics["sca_overflow"][0])
-        rows.append((name, config, min(times), compile_s, overflow))
-        print(f"  {name}: {min(times) * 1e3:.0f} ms (first call {compile_s:.1f} s)", flush=True)
+        result = encoder_latency(config, flags_.model_reps, rng)
+        rows.append((name, config, result["ms"] / 1e3, result["compile_s"], result["overflow"]))
+        print(
+            f"  {name}: {result['ms']:.0f} ms (first call {result['compile_s']:.1f} s)", flush=True
+        )
 
     default_ms = next((r[2] * 1e3 for r in rows if r[0] == "default"), None)
     print()

@@ -184,8 +184,15 @@ SHAPES = {
     "tiny_tsa": (2, 2500, 8, 32, 4, ((50, 50),)),
     "base_sca": (6, 10000, 8, 32, 8, ((116, 200), (58, 100), (29, 50), (15, 25))),
     "base_tsa": (2, 40000, 8, 32, 4, ((200, 200),)),
+    # scripts/gpu_check.py --smoke: the same layouts shrunk to compile in a second on a CPU
+    "smoke_sca": (6, 60, 2, 8, 4, ((4, 6), (2, 3))),
+    "smoke_tsa": (2, 100, 2, 8, 4, ((10, 10),)),
 }
-GROUPS = {"tiny": ("tiny_sca", "tiny_tsa"), "base": ("base_sca", "base_tsa")}
+GROUPS = {
+    "tiny": ("tiny_sca", "tiny_tsa"),
+    "base": ("base_sca", "base_tsa"),
+    "smoke": ("smoke_sca", "smoke_tsa"),
+}
 
 flags.DEFINE_list(
     "ops_shapes", ["tiny", "base"], f"Shape names {tuple(SHAPES)} or groups {tuple(GROUPS)}."

@@ -65,14 +65,22 @@ def _synthetic_clip(config, clip_length: int, batch: int) -> dict:
 
 def measure(preset: str, clip_length: int, batch: int) -> dict:
     """One process's measurement (see the module docstring)."""
+    from bevjax.config import get_config
+
+    return measure_config(get_config(preset), clip_length, batch)
+
+
+def measure_config(config, clip_length: int, batch: int, steps: int = 1) -> dict:
+    """`measure` of a config (batch size and devices set here): XLA's plan, host RSS, the
+    last of `steps` steps' seconds and, on a device with an allocator (GPU), its peak
+    bytes in use."""
     import jax
     import numpy as np
     import psutil
 
     from bevjax import model, predict, train
-    from bevjax.config import get_config
 
-    config = get_config(preset)
+    config = config.copy_and_resolve_references()
     config.train.batch_size = batch
     config.parallel.num_devices = 1
     mesh = train.make_mesh(config)
@@ -99,13 +107,16 @@ def measure(preset: str, clip_length: int, batch: int) -> dict:
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
-    start = time.perf_counter()
-    state, metrics = compiled(state, batch_arrays)
-    jax.block_until_ready((state, metrics))
-    seconds = time.perf_counter() - start
+    for _ in range(steps):  # the last step's time (the first also allocates)
+        start = time.perf_counter()
+        state, metrics = compiled(state, batch_arrays)
+        jax.block_until_ready((state, metrics))
+        seconds = time.perf_counter() - start
     done.set()
     sampler.join()
+    device_stats = jax.local_devices()[0].memory_stats() or {}
     return {
+        "device_peak_mib": device_stats.get("peak_bytes_in_use", float("nan")) / 2**20,
         "clip_length": clip_length,
         "temp_mib": analysis.temp_size_in_bytes / 2**20 if analysis else float("nan"),
         "args_out_mib": (analysis.argument_size_in_bytes + analysis.output_size_in_bytes) / 2**20
