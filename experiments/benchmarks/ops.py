@@ -35,6 +35,9 @@ fwd+bwd is one jitted function returning the gradients w.r.t. value, sampling lo
 attention weights of <output, fixed random cotangent>.
 """
 
+import json
+import os
+import subprocess
 import time
 from collections.abc import Callable, Sequence
 
@@ -52,6 +55,7 @@ from bevjax.ops.deformable import (
     _rows_and_chunks,
     _unchunked,
 )
+from experiments.benchmarks import torch_ops
 
 # ---------------------------------------------------------------- chunked, remat autodiff
 
@@ -202,24 +206,58 @@ flags.DEFINE_integer("ops_reps", 3, "Timed repetitions per entry (fastest report
 flags.DEFINE_enum("ops_dtype", "float32", ["float32", "bfloat16"], "dtype of all inputs.")
 flags.DEFINE_bool("ops_backward", True, "Also time forward+backward.")
 flags.DEFINE_bool("ops_memory_only", False, "Compile and report memory without running.")
+flags.DEFINE_bool(
+    "ops_torch", True, "Also time torch grid_sample (the official PyTorch path), side by side."
+)
+flags.DEFINE_string(
+    "ops_torch_python", "", "A Python with torch for the side by side (default: see torch_runner)."
+)
 flags.DEFINE_integer(
     "ops_max_mib", 3072, "Compile but do not run executables planning more than this (MiB)."
 )
 
 
 def make_inputs(name: str, dtype) -> tuple:
-    batch, queries, heads, dh, points, shapes = SHAPES[name]
-    rng = np.random.default_rng(0)
-    total = sum(h * w for h, w in shapes)
-    levels = len(shapes)
-    value = rng.normal(size=(batch, total, heads, dh)).astype(np.float32)
-    # Locations slightly beyond [0, 1] so the zero-padding path is exercised too.
-    locations = rng.uniform(-0.05, 1.05, (batch, queries, heads, levels, points, 2))
-    weights = rng.uniform(size=(batch, queries, heads, levels, points))
-    weights = weights / weights.sum(axis=(-2, -1), keepdims=True)
-    cotangent = rng.normal(size=(batch, queries, heads * dh))
-    arrays = [jnp.asarray(a, dtype) for a in (value, locations, weights, cotangent)]
-    return shapes, arrays
+    """(level shapes, [value, locations, weights, cotangent] as `dtype` arrays) of a shape
+    in SHAPES: `torch_ops.numpy_inputs`, the inputs the PyTorch side times too."""
+    shapes, arrays = torch_ops.numpy_inputs(SHAPES[name])
+    return shapes, [jnp.asarray(a, dtype) for a in arrays]
+
+
+# ------------------------------------------------------------ PyTorch side by side
+REFERENCE_VENV_PYTHON = "/tmp/official-ref-venv/bin/python"  # ../shared/reference/setup.sh
+
+
+def torch_runner(python: str) -> tuple[Callable | None, str]:
+    """(spec, reps -> {'fwd_ms', 'fwd_bwd_ms', ...}) timing `torch_ops.torch_msda`, and a line
+    saying where torch came from. In process when this Python has torch (the `bench`
+    extra), else in a child `python` (default: the reference venv, when it exists); None
+    and the reason when neither has it."""
+    if not python:
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            python = REFERENCE_VENV_PYTHON if os.path.exists(REFERENCE_VENV_PYTHON) else ""
+        else:
+            return torch_ops.time_torch, f"torch {torch.__version__} in this process"
+    if not python:
+        return None, (
+            "torch: not installed (pip install -e '.[bench]', or bash "
+            "../shared/reference/setup.sh for its venv): PyTorch columns skipped"
+        )
+    if not os.path.exists(python):
+        return None, f"torch: --ops_torch_python {python} does not exist: PyTorch columns skipped"
+
+    def run(spec, reps):
+        request = json.dumps({"shape": spec, "reps": reps})
+        out = subprocess.run(
+            [python, torch_ops.__file__, request], capture_output=True, text=True, check=False
+        )
+        if out.returncode != 0:
+            raise RuntimeError(f"{python} torch_ops.py failed:\n{out.stderr[-2000:]}")
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    return run, f"torch from {python} (a child process)"
 
 
 def _planned_bytes(compiled) -> int:
@@ -301,9 +339,10 @@ def main() -> None:
     header += f"{'fwd MiB':>10}{'fwd+bwd MiB':>13}"
     print(header)
     print("-" * len(header))
+    rows = {}
     for name in names:
         for impl in config.ops_impls:
-            row = bench_one(
+            rows[impl, name] = row = bench_one(
                 name,
                 impl,
                 dtype,
@@ -318,6 +357,43 @@ def main() -> None:
                 f"{_fmt_mib(row.get('bwd_mem')):>13}",
                 flush=True,
             )
+
+    if config.ops_torch:
+        side_by_side(names, rows, dtype, config)
+
+
+def side_by_side(names, rows, dtype, config) -> None:
+    """The library op (`chunked`) against torch grid_sample on the same inputs: ratio =
+    JAX ms / torch ms (issue 16's goal for the TSA shape: <= 0.5)."""
+    print()
+    if dtype != jnp.float32:
+        print("torch side by side: float32 only (--ops_dtype=float32): skipped")
+        return
+    runner, source = torch_runner(config.ops_torch_python)
+    print(f"side by side with torch grid_sample ({source}); ratio = bevjax / torch, goal <= 0.5")
+    if runner is None:
+        return
+    header = f"{'shape':<10}{'jax fwd':>9}{'torch fwd':>11}{'ratio':>7}"
+    header += f"{'jax f+b':>10}{'torch f+b':>11}{'ratio':>7}"
+    print(header + "   (ms)")
+    print("-" * len(header))
+    for name in names:
+        ours = rows.get(("chunked", name)) or bench_one(
+            name, "chunked", dtype, config.ops_reps, True, False, config.ops_max_mib
+        )
+        theirs = runner(list(SHAPES[name]), config.ops_reps)
+        cells = []
+        for jax_key, torch_key in (("fwd_ms", "fwd_ms"), ("bwd_ms", "fwd_bwd_ms")):
+            mine, other = ours.get(jax_key), theirs.get(torch_key)
+            ratio = "-" if mine is None or not other else f"{mine / other:.2f}"
+            cells.append((mine, other, ratio))
+        (f_j, f_t, f_r), (b_j, b_t, b_r) = cells
+        print(
+            f"{name:<10}{_fmt_ms(f_j):>9}{_fmt_ms(f_t):>11}{f_r:>7}"
+            f"{_fmt_ms(b_j):>10}{_fmt_ms(b_t):>11}{b_r:>7}",
+            flush=True,
+        )
+    print(f"torch threads {theirs.get('threads')}, XLA CPU: all {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":
