@@ -39,8 +39,18 @@ format: $(STAMP)
 	$(PY) -m ruff format bevjax experiments scripts tests
 	$(PY) -m ruff check --fix bevjax experiments scripts tests
 
+# The issue-16 numbers, each section a program of experiments/benchmarks (CPU sizes; the GPU
+# ones are scripts/gpu_check.py): the deformable op at the tiny shapes with the torch
+# grid_sample side by side, the tiny head against the official PyTorch head (both need
+# torch: the `bench` extra or ../shared/reference/setup.sh's venv; each prints a skip line
+# without it), and peak host memory of the demo's training process and a base forward.
 bench: $(STAMP)
-	$(PY) -m experiments.benchmarks.ops
+	@echo "== deformable attention op (bevjax vs torch grid_sample) =="
+	$(PY) -m experiments.benchmarks.ops --ops_shapes=tiny --ops_reps=5
+	@echo "== tiny head vs the official PyTorch head (CPU) =="
+	$(PY) -m experiments.benchmarks.head
+	@echo "== peak host memory =="
+	$(PY) -m experiments.benchmarks.memory
 
 clean:
 	rm -rf $(VENV) .jax_cache .pytest_cache
