@@ -31,7 +31,7 @@ import numpy as np
 
 
 def load_artifact(directory: str):
-    """-> (exported, manifest, params {name: array}, initial state {field: array})."""
+    """-> (exported, manifest, params {name: device array}, initial state {field: array})."""
     manifest_path = os.path.join(directory, "predict.json")
     if not os.path.exists(manifest_path):
         raise FileNotFoundError(f"{directory}: no predict.json (not an exported predict)")
@@ -42,7 +42,8 @@ def load_artifact(directory: str):
     with open(os.path.join(directory, manifest["artifact"]), "rb") as f:
         exported = jax.export.deserialize(bytearray(f.read()))
     with np.load(os.path.join(directory, manifest["params_file"])) as data:
-        params = {name: data[name] for name in data.files}
+        # On the device once: numpy arguments would be copied to it again on every call.
+        params = jax.device_put({name: data[name] for name in data.files})
     with np.load(os.path.join(directory, manifest["initial_state_file"])) as data:
         state = {name: data[name] for name in data.files}
     return exported, manifest, params, state

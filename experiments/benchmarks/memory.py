@@ -36,6 +36,9 @@ from absl import app, flags
 _DEMO_STEPS = flags.DEFINE_integer("memory_demo_steps", 10, "Training steps of the demo run.")
 _DEMO = flags.DEFINE_bool("memory_demo", True, "Measure the demo's training process.")
 _BASE = flags.DEFINE_bool("memory_base", True, "Measure a base-size forward (minutes on CPU).")
+_BASE_MAX_GIB = flags.DEFINE_float(
+    "memory_base_max_gib", 8.0, "Compile but do not run a base forward planning more than this."
+)
 
 
 def _vm_hwm_mib() -> float:
@@ -63,7 +66,7 @@ def demo_child(steps: int) -> dict:
     return {"vm_hwm_mib": _vm_hwm_mib(), "seconds": seconds, "steps": steps}
 
 
-def base_forward_child() -> dict:
+def base_forward_child(max_gib: float) -> dict:
     import jax
     import numpy as np
 
@@ -88,9 +91,11 @@ def base_forward_child() -> dict:
         + stats.temp_size_in_bytes
         - stats.alias_size_in_bytes
     ) / 2**20
-    start = time.perf_counter()
-    jax.block_until_ready(compiled(variables, state, frame))
-    seconds = time.perf_counter() - start
+    seconds = float("nan")
+    if plan <= max_gib * 1024:  # a shared 24 GiB machine: do not run what cannot fit
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(variables, state, frame))
+        seconds = time.perf_counter() - start
     return {
         "vm_hwm_mib": _vm_hwm_mib(),
         "xla_plan_mib": plan,
@@ -123,14 +128,19 @@ def main() -> None:
             flush=True,
         )
     if _BASE.value:
-        row, maxrss = _run_child("base")
+        row, maxrss = _run_child("base", str(_BASE_MAX_GIB.value))
         height, width = row["image_hw"]
         print(
             f"  base forward (1 frame, 6 x {height}x{width}, float32, CPU): VmHWM "
             f"{row['vm_hwm_mib']:.0f} MiB, ru_maxrss {maxrss:.0f} MiB (the largest child "
             f"so far); XLA plan {row['xla_plan_mib']:.0f} MiB (temporaries "
             f"{row['xla_temp_mib']:.0f}), parameters {row['params_mib']:.0f} MiB; forward "
-            f"{row['forward_s']:.1f} s",
+            f"{row['forward_s']:.1f} s"
+            + (
+                ""
+                if row["forward_s"] == row["forward_s"]
+                else " (not run: over --memory_base_max_gib)"
+            ),
             flush=True,
         )
 
@@ -138,7 +148,8 @@ def main() -> None:
 if __name__ == "__main__":
     if len(sys.argv) >= 3 and sys.argv[1] == "--child":
         kind = sys.argv[2]
-        result = demo_child(int(sys.argv[3])) if kind == "demo" else base_forward_child()
+        arg = sys.argv[3]
+        result = demo_child(int(arg)) if kind == "demo" else base_forward_child(float(arg))
         print(json.dumps(result), flush=True)
     else:
         app.run(lambda argv: main())
