@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 
+import numpy as np
 from absl import app, flags
 
 _DEMO_STEPS = flags.DEFINE_integer("memory_demo_steps", 10, "Training steps of the demo run.")
@@ -134,12 +135,11 @@ def main() -> None:
             f"  base forward (1 frame, 6 x {height}x{width}, float32, CPU): VmHWM "
             f"{row['vm_hwm_mib']:.0f} MiB, ru_maxrss {maxrss:.0f} MiB (the largest child "
             f"so far); XLA plan {row['xla_plan_mib']:.0f} MiB (temporaries "
-            f"{row['xla_temp_mib']:.0f}), parameters {row['params_mib']:.0f} MiB; forward "
-            f"{row['forward_s']:.1f} s"
+            f"{row['xla_temp_mib']:.0f}), parameters {row['params_mib']:.0f} MiB; "
             + (
-                ""
-                if row["forward_s"] == row["forward_s"]
-                else " (not run: over --memory_base_max_gib)"
+                f"forward {row['forward_s']:.1f} s"
+                if np.isfinite(row["forward_s"])
+                else f"not run (plan over --memory_base_max_gib={_BASE_MAX_GIB.value:g})"
             ),
             flush=True,
         )

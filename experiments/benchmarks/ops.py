@@ -209,6 +209,7 @@ flags.DEFINE_bool("ops_memory_only", False, "Compile and report memory without r
 flags.DEFINE_bool(
     "ops_torch", True, "Also time torch grid_sample (the official PyTorch path), side by side."
 )
+flags.DEFINE_integer("ops_rounds", 3, "Alternating JAX / torch rounds of the side by side.")
 flags.DEFINE_string(
     "ops_torch_python", "", "A Python with torch for the side by side (default: see torch_runner)."
 )
@@ -284,9 +285,8 @@ def _time_ms(compiled, args, reps: int) -> float:
     return 1e3 * float(np.min(times))
 
 
-def bench_one(
-    name: str, impl: str, dtype, reps: int, backward: bool, memory_only: bool, max_mib: int
-):
+def compile_pair(name: str, impl: str, dtype, backward: bool = True):
+    """(forward executable, its args, forward+backward executable or None, its args)."""
     shapes, (value, locations, weights, cotangent) = make_inputs(name, dtype)
     msda = VARIANTS[impl]
 
@@ -297,16 +297,25 @@ def bench_one(
         out, pullback = jax.vjp(forward, value, locations, weights)
         return pullback(cotangent.astype(out.dtype))
 
+    fwd_args = (value, locations, weights)
+    fwd = jax.jit(forward).lower(*fwd_args).compile()
+    both_args = (value, locations, weights, cotangent)
+    both = jax.jit(forward_backward).lower(*both_args).compile() if backward else None
+    return fwd, fwd_args, both, both_args
+
+
+def bench_one(
+    name: str, impl: str, dtype, reps: int, backward: bool, memory_only: bool, max_mib: int
+):
+    fwd, fwd_args, both, both_args = compile_pair(name, impl, dtype, backward)
     row = {"impl": impl, "shape": name}
-    fwd = jax.jit(forward).lower(value, locations, weights).compile()
     row["fwd_mem"] = _planned_bytes(fwd)
     if not memory_only and row["fwd_mem"] <= max_mib * 2**20:
-        row["fwd_ms"] = _time_ms(fwd, (value, locations, weights), reps)
+        row["fwd_ms"] = _time_ms(fwd, fwd_args, reps)
     if backward:
-        both = jax.jit(forward_backward).lower(value, locations, weights, cotangent).compile()
         row["bwd_mem"] = _planned_bytes(both)
         if not memory_only and row["bwd_mem"] <= max_mib * 2**20:
-            row["bwd_ms"] = _time_ms(both, (value, locations, weights, cotangent), reps)
+            row["bwd_ms"] = _time_ms(both, both_args, reps)
     return row
 
 
@@ -339,10 +348,9 @@ def main() -> None:
     header += f"{'fwd MiB':>10}{'fwd+bwd MiB':>13}"
     print(header)
     print("-" * len(header))
-    rows = {}
     for name in names:
         for impl in config.ops_impls:
-            rows[impl, name] = row = bench_one(
+            row = bench_one(
                 name,
                 impl,
                 dtype,
@@ -359,38 +367,42 @@ def main() -> None:
             )
 
     if config.ops_torch:
-        side_by_side(names, rows, dtype, config)
+        side_by_side(names, dtype, config)
 
 
-def side_by_side(names, rows, dtype, config) -> None:
+def side_by_side(names, dtype, config) -> None:
     """The library op (`chunked`) against torch grid_sample on the same inputs: ratio =
-    JAX ms / torch ms (issue 16's goal for the TSA shape: <= 0.5)."""
+    JAX ms / torch ms (issue 16's goal for the TSA shape: <= 0.5). The two sides are timed
+    in alternation, --ops_rounds times, each side's fastest kept: on a shared machine the
+    load then falls on both alike (the JAX table above was timed minutes earlier)."""
     print()
     if dtype != jnp.float32:
         print("torch side by side: float32 only (--ops_dtype=float32): skipped")
         return
     runner, source = torch_runner(config.ops_torch_python)
-    print(f"side by side with torch grid_sample ({source}); ratio = bevjax / torch, goal <= 0.5")
+    print(
+        f"side by side with torch grid_sample ({source}); fastest of {config.ops_rounds} "
+        f"alternating rounds of {config.ops_reps} runs; ratio = bevjax / torch, goal <= 0.5"
+    )
     if runner is None:
         return
     header = f"{'shape':<10}{'jax fwd':>9}{'torch fwd':>11}{'ratio':>7}"
     header += f"{'jax f+b':>10}{'torch f+b':>11}{'ratio':>7}"
     print(header + "   (ms)")
     print("-" * len(header))
+    theirs = {}
     for name in names:
-        ours = rows.get(("chunked", name)) or bench_one(
-            name, "chunked", dtype, config.ops_reps, True, False, config.ops_max_mib
-        )
-        theirs = runner(list(SHAPES[name]), config.ops_reps)
-        cells = []
-        for jax_key, torch_key in (("fwd_ms", "fwd_ms"), ("bwd_ms", "fwd_bwd_ms")):
-            mine, other = ours.get(jax_key), theirs.get(torch_key)
-            ratio = "-" if mine is None or not other else f"{mine / other:.2f}"
-            cells.append((mine, other, ratio))
-        (f_j, f_t, f_r), (b_j, b_t, b_r) = cells
+        fwd, fwd_args, both, both_args = compile_pair(name, "chunked", dtype)
+        best = {"jax_fwd": [], "jax_both": [], "torch_fwd": [], "torch_both": []}
+        for _ in range(max(config.ops_rounds, 1)):
+            best["jax_fwd"].append(_time_ms(fwd, fwd_args, config.ops_reps))
+            best["jax_both"].append(_time_ms(both, both_args, config.ops_reps))
+            theirs = runner(list(SHAPES[name]), config.ops_reps)
+            best["torch_fwd"].append(theirs["fwd_ms"])
+            best["torch_both"].append(theirs["fwd_bwd_ms"])
+        jf, jb, tf, tb = (min(best[k]) for k in ("jax_fwd", "jax_both", "torch_fwd", "torch_both"))
         print(
-            f"{name:<10}{_fmt_ms(f_j):>9}{_fmt_ms(f_t):>11}{f_r:>7}"
-            f"{_fmt_ms(b_j):>10}{_fmt_ms(b_t):>11}{b_r:>7}",
+            f"{name:<10}{jf:>9.1f}{tf:>11.1f}{jf / tf:>7.2f}{jb:>10.1f}{tb:>11.1f}{jb / tb:>7.2f}",
             flush=True,
         )
     print(f"torch threads {theirs.get('threads')}, XLA CPU: all {os.cpu_count()} cores")
