@@ -15,7 +15,6 @@ MCAP log and writes the detections as one.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -190,28 +189,6 @@ def validate_state(state: BEVState, config: ml_collections.ConfigDict, batch: in
             )
 
 
-def _predict_frame(
-    variables: dict[str, Any],
-    state: BEVState,
-    frame: dict[str, Any],
-    config: ml_collections.ConfigDict,
-) -> tuple[Detections, BEVState]:
-    """The traced body of `predict` (shared by `make_predict_fn` and `export_predict`)."""
-    m = config.model
-    outputs, new_state = model_lib.frame_step(variables, state, frame, config=config, train=False)
-    detections = decode_detections(
-        outputs["cls_logits"][-1],
-        outputs["box_code"][-1],
-        int(m.max_detections),
-        tuple(m.post_center_range),
-    )
-    if "seg_logits" in outputs:  # the map segmentation head: last layer's masks
-        height, width = m.bev_hw
-        logits = outputs["seg_logits"][-1]
-        detections["seg"] = jax.nn.sigmoid(logits).reshape(*logits.shape[:2], height, width)
-    return detections, new_state
-
-
 def make_predict_fn(
     config: ml_collections.ConfigDict,
 ) -> Callable[[dict[str, Any], BEVState, dict[str, Any]], tuple[Detections, BEVState]]:
@@ -222,9 +199,23 @@ def make_predict_fn(
     `config.model.seg_head` also seg [B, S, H, W] float32, the BEV map probabilities
     (`bevjax.constants.SEG_CLASSES`; row = y, column = x of the BEV frame).
     """
+    m = config.model
 
     def predict_jit(variables, state, frame):
-        return _predict_frame(variables, state, frame, config)
+        outputs, new_state = model_lib.frame_step(
+            variables, state, frame, config=config, train=False
+        )
+        detections = decode_detections(
+            outputs["cls_logits"][-1],
+            outputs["box_code"][-1],
+            int(m.max_detections),
+            tuple(m.post_center_range),
+        )
+        if "seg_logits" in outputs:  # the map segmentation head: last layer's masks
+            height, width = m.bev_hw
+            logits = outputs["seg_logits"][-1]
+            detections["seg"] = jax.nn.sigmoid(logits).reshape(*logits.shape[:2], height, width)
+        return detections, new_state
 
     jitted = jax.jit(predict_jit)
 
@@ -385,11 +376,15 @@ def unflatten_variables(flat: Mapping[str, Any]) -> dict[str, Any]:
 
 def state_to_dict(state: BEVState) -> dict[str, Any]:
     """BEVState -> {field: array} (the exported predict's state layout)."""
+    import dataclasses
+
     return {f.name: getattr(state, f.name) for f in dataclasses.fields(BEVState)}
 
 
 def state_from_dict(fields: Mapping[str, Any]) -> BEVState:
     """{field: array} -> BEVState; a missing or unknown field raises naming it."""
+    import dataclasses
+
     names = [f.name for f in dataclasses.fields(BEVState)]
     if sorted(fields) != sorted(names):
         raise KeyError(f"state fields {sorted(fields)} != BEVState fields {sorted(names)}")
@@ -421,10 +416,11 @@ def export_predict(
     if batch_size < 1:
         raise ValueError(f"export_predict: batch_size must be >= 1, got {batch_size}")
 
+    # make_predict_fn's predict: its checks see the traced shapes, its jit nests in this one.
+    predict = make_predict_fn(config)
+
     def predict_flat(params, state, frame):
-        detections, new_state = _predict_frame(
-            unflatten_variables(params), state_from_dict(state), frame, config
-        )
+        detections, new_state = predict(unflatten_variables(params), state_from_dict(state), frame)
         return detections, state_to_dict(new_state)
 
     params = _abstract(flatten_variables(variables))

@@ -81,9 +81,8 @@ def base_forward_child(max_gib: float) -> dict:
     variables = predict.init_params(config, 0)
     num_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables))
     state = predict.init_state(config, 1)
-    lowered = jax.jit(
-        lambda v, s, f: predict._predict_frame(v, s, f, config)  # the body predict jits
-    ).lower(variables, state, frame)
+    predict_fn = predict.make_predict_fn(config)
+    lowered = jax.jit(predict_fn).lower(variables, state, frame)
     compiled = lowered.compile()
     stats = compiled.memory_analysis()
     plan = (
