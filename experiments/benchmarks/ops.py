@@ -35,6 +35,9 @@ fwd+bwd is one jitted function returning the gradients w.r.t. value, sampling lo
 attention weights of <output, fixed random cotangent>.
 """
 
+import json
+import os
+import subprocess
 import time
 from collections.abc import Callable, Sequence
 
@@ -52,6 +55,7 @@ from bevjax.ops.deformable import (
     _rows_and_chunks,
     _unchunked,
 )
+from experiments.benchmarks import torch_ops
 
 # ---------------------------------------------------------------- chunked, remat autodiff
 
@@ -184,8 +188,15 @@ SHAPES = {
     "tiny_tsa": (2, 2500, 8, 32, 4, ((50, 50),)),
     "base_sca": (6, 10000, 8, 32, 8, ((116, 200), (58, 100), (29, 50), (15, 25))),
     "base_tsa": (2, 40000, 8, 32, 4, ((200, 200),)),
+    # scripts/gpu_check.py --smoke: the same layouts shrunk to compile in a second on a CPU
+    "smoke_sca": (6, 60, 2, 8, 4, ((4, 6), (2, 3))),
+    "smoke_tsa": (2, 100, 2, 8, 4, ((10, 10),)),
 }
-GROUPS = {"tiny": ("tiny_sca", "tiny_tsa"), "base": ("base_sca", "base_tsa")}
+GROUPS = {
+    "tiny": ("tiny_sca", "tiny_tsa"),
+    "base": ("base_sca", "base_tsa"),
+    "smoke": ("smoke_sca", "smoke_tsa"),
+}
 
 flags.DEFINE_list(
     "ops_shapes", ["tiny", "base"], f"Shape names {tuple(SHAPES)} or groups {tuple(GROUPS)}."
@@ -195,24 +206,59 @@ flags.DEFINE_integer("ops_reps", 3, "Timed repetitions per entry (fastest report
 flags.DEFINE_enum("ops_dtype", "float32", ["float32", "bfloat16"], "dtype of all inputs.")
 flags.DEFINE_bool("ops_backward", True, "Also time forward+backward.")
 flags.DEFINE_bool("ops_memory_only", False, "Compile and report memory without running.")
+flags.DEFINE_bool(
+    "ops_torch", True, "Also time torch grid_sample (the official PyTorch path), side by side."
+)
+flags.DEFINE_integer("ops_rounds", 3, "Alternating JAX / torch rounds of the side by side.")
+flags.DEFINE_string(
+    "ops_torch_python", "", "A Python with torch for the side by side (default: see torch_runner)."
+)
 flags.DEFINE_integer(
     "ops_max_mib", 3072, "Compile but do not run executables planning more than this (MiB)."
 )
 
 
 def make_inputs(name: str, dtype) -> tuple:
-    batch, queries, heads, dh, points, shapes = SHAPES[name]
-    rng = np.random.default_rng(0)
-    total = sum(h * w for h, w in shapes)
-    levels = len(shapes)
-    value = rng.normal(size=(batch, total, heads, dh)).astype(np.float32)
-    # Locations slightly beyond [0, 1] so the zero-padding path is exercised too.
-    locations = rng.uniform(-0.05, 1.05, (batch, queries, heads, levels, points, 2))
-    weights = rng.uniform(size=(batch, queries, heads, levels, points))
-    weights = weights / weights.sum(axis=(-2, -1), keepdims=True)
-    cotangent = rng.normal(size=(batch, queries, heads * dh))
-    arrays = [jnp.asarray(a, dtype) for a in (value, locations, weights, cotangent)]
-    return shapes, arrays
+    """(level shapes, [value, locations, weights, cotangent] as `dtype` arrays) of a shape
+    in SHAPES: `torch_ops.numpy_inputs`, the inputs the PyTorch side times too."""
+    shapes, arrays = torch_ops.numpy_inputs(SHAPES[name])
+    return shapes, [jnp.asarray(a, dtype) for a in arrays]
+
+
+# ------------------------------------------------------------ PyTorch side by side
+REFERENCE_VENV_PYTHON = "/tmp/official-ref-venv/bin/python"  # ../shared/reference/setup.sh
+
+
+def torch_runner(python: str) -> tuple[Callable | None, str]:
+    """(spec, reps -> {'fwd_ms', 'fwd_bwd_ms', ...}) timing `torch_ops.torch_msda`, and a line
+    saying where torch came from. In process when this Python has torch (the `bench`
+    extra), else in a child `python` (default: the reference venv, when it exists); None
+    and the reason when neither has it."""
+    if not python:
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            python = REFERENCE_VENV_PYTHON if os.path.exists(REFERENCE_VENV_PYTHON) else ""
+        else:
+            return torch_ops.time_torch, f"torch {torch.__version__} in this process"
+    if not python:
+        return None, (
+            "torch: not installed (pip install -e '.[bench]', or bash "
+            "../shared/reference/setup.sh for its venv): PyTorch columns skipped"
+        )
+    if not os.path.exists(python):
+        return None, f"torch: --ops_torch_python {python} does not exist: PyTorch columns skipped"
+
+    def run(spec, reps):
+        request = json.dumps({"shape": spec, "reps": reps})
+        out = subprocess.run(
+            [python, torch_ops.__file__, request], capture_output=True, text=True, check=False
+        )
+        if out.returncode != 0:
+            raise RuntimeError(f"{python} torch_ops.py failed:\n{out.stderr[-2000:]}")
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    return run, f"torch from {python} (a child process)"
 
 
 def _planned_bytes(compiled) -> int:
@@ -239,9 +285,8 @@ def _time_ms(compiled, args, reps: int) -> float:
     return 1e3 * float(np.min(times))
 
 
-def bench_one(
-    name: str, impl: str, dtype, reps: int, backward: bool, memory_only: bool, max_mib: int
-):
+def compile_pair(name: str, impl: str, dtype, backward: bool = True):
+    """(forward executable, its args, forward+backward executable or None, its args)."""
     shapes, (value, locations, weights, cotangent) = make_inputs(name, dtype)
     msda = VARIANTS[impl]
 
@@ -252,16 +297,25 @@ def bench_one(
         out, pullback = jax.vjp(forward, value, locations, weights)
         return pullback(cotangent.astype(out.dtype))
 
+    fwd_args = (value, locations, weights)
+    fwd = jax.jit(forward).lower(*fwd_args).compile()
+    both_args = (value, locations, weights, cotangent)
+    both = jax.jit(forward_backward).lower(*both_args).compile() if backward else None
+    return fwd, fwd_args, both, both_args
+
+
+def bench_one(
+    name: str, impl: str, dtype, reps: int, backward: bool, memory_only: bool, max_mib: int
+):
+    fwd, fwd_args, both, both_args = compile_pair(name, impl, dtype, backward)
     row = {"impl": impl, "shape": name}
-    fwd = jax.jit(forward).lower(value, locations, weights).compile()
     row["fwd_mem"] = _planned_bytes(fwd)
     if not memory_only and row["fwd_mem"] <= max_mib * 2**20:
-        row["fwd_ms"] = _time_ms(fwd, (value, locations, weights), reps)
+        row["fwd_ms"] = _time_ms(fwd, fwd_args, reps)
     if backward:
-        both = jax.jit(forward_backward).lower(value, locations, weights, cotangent).compile()
         row["bwd_mem"] = _planned_bytes(both)
         if not memory_only and row["bwd_mem"] <= max_mib * 2**20:
-            row["bwd_ms"] = _time_ms(both, (value, locations, weights, cotangent), reps)
+            row["bwd_ms"] = _time_ms(both, both_args, reps)
     return row
 
 
@@ -311,6 +365,47 @@ def main() -> None:
                 f"{_fmt_mib(row.get('bwd_mem')):>13}",
                 flush=True,
             )
+
+    if config.ops_torch:
+        side_by_side(names, dtype, config)
+
+
+def side_by_side(names, dtype, config) -> None:
+    """The library op (`chunked`) against torch grid_sample on the same inputs: ratio =
+    JAX ms / torch ms (issue 16's goal for the TSA shape: <= 0.5). The two sides are timed
+    in alternation, --ops_rounds times, each side's fastest kept: on a shared machine the
+    load then falls on both alike (the JAX table above was timed minutes earlier)."""
+    print()
+    if dtype != jnp.float32:
+        print("torch side by side: float32 only (--ops_dtype=float32): skipped")
+        return
+    runner, source = torch_runner(config.ops_torch_python)
+    print(
+        f"side by side with torch grid_sample ({source}); fastest of {config.ops_rounds} "
+        f"alternating rounds of {config.ops_reps} runs; ratio = bevjax / torch, goal <= 0.5"
+    )
+    if runner is None:
+        return
+    header = f"{'shape':<10}{'jax fwd':>9}{'torch fwd':>11}{'ratio':>7}"
+    header += f"{'jax f+b':>10}{'torch f+b':>11}{'ratio':>7}"
+    print(header + "   (ms)")
+    print("-" * len(header))
+    theirs = {}
+    for name in names:
+        fwd, fwd_args, both, both_args = compile_pair(name, "chunked", dtype)
+        best = {"jax_fwd": [], "jax_both": [], "torch_fwd": [], "torch_both": []}
+        for _ in range(max(config.ops_rounds, 1)):
+            best["jax_fwd"].append(_time_ms(fwd, fwd_args, config.ops_reps))
+            best["jax_both"].append(_time_ms(both, both_args, config.ops_reps))
+            theirs = runner(list(SHAPES[name]), config.ops_reps)
+            best["torch_fwd"].append(theirs["fwd_ms"])
+            best["torch_both"].append(theirs["fwd_bwd_ms"])
+        jf, jb, tf, tb = (min(best[k]) for k in ("jax_fwd", "jax_both", "torch_fwd", "torch_both"))
+        print(
+            f"{name:<10}{jf:>9.1f}{tf:>11.1f}{jf / tf:>7.2f}{jb:>10.1f}{tb:>11.1f}{jb / tb:>7.2f}",
+            flush=True,
+        )
+    print(f"torch threads {theirs.get('threads')}, XLA CPU: all {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":
