@@ -27,11 +27,17 @@ def locked() -> dict[str, Version]:
     return pins
 
 
+# Extras the lock does not cover: `bench` (torch, for make bench's side by side) is
+# installed by hand where wanted, never by the README's commands or CI.
+UNLOCKED_EXTRAS = ("bench",)
+
+
 def declared() -> list[Requirement]:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     requirements = list(project["dependencies"])
-    for extra in project.get("optional-dependencies", {}).values():
-        requirements += extra
+    for name, extra in project.get("optional-dependencies", {}).items():
+        if name not in UNLOCKED_EXTRAS:
+            requirements += extra
     return [Requirement(r) for r in requirements]
 
 
