@@ -11,11 +11,15 @@ serves every parallel mode:
 - `jax.pmap` over the same devices (`config.parallel.mode='pmap'`): the same function
   with `axis_name='data'`, losses and gradients summed by `lax.psum`.
 
-All modes give the same loss and update for the same global batch (tests/test_train.py).
+All modes give the same loss and update for the same global batch (tests/test_train.py),
+dropout and GridMask included: every example draws its randomness from its own key,
+`example_keys(rng, step, global example index)`, so the numbers do not depend on how the
+batch is laid out over devices (tests/test_train_model.py).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
@@ -34,8 +38,8 @@ from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 from bevjax import losses
 
 PyTree = Any
-# forward(variables, clip, rng, *, train) -> outputs with 'cls_logits' [L,B,Q,C] and
-# 'box_code' [L,B,Q,10] of the clip's last frame.
+# forward(variables, clip, keys, *, train) -> outputs with 'cls_logits' [L,B,Q,C] and
+# 'box_code' [L,B,Q,10] of the clip's last frame; keys [B] one PRNG key per clip.
 ForwardFn = Callable[..., Mapping[str, jax.Array]]
 DATA_AXIS = "data"
 # Param labels of `bevjax.model.param_labels`.
@@ -133,7 +137,7 @@ class TrainState:
     params: the model parameters (float32), frozen ones included.
     model_state: other model variables ({'batch_stats': ...}), never updated.
     opt_state: the optax state.
-    rng: [2] uint32 raw PRNG key; step s uses fold_in(rng, s).
+    rng: [2] uint32 raw PRNG key; step s, example i (global) uses `example_keys`.
     nonfinite_total: [] int32 updates skipped for non-finite loss / gradients.
     nonfinite_in_a_row: [] int32 the current streak of skipped updates.
     """
@@ -249,16 +253,81 @@ def make_optimizer(
 
 
 # ------------------------------------------------------------------------------ model
+# Model outputs whose leading axis is the decoder layer (B second); all others lead with B.
+_LAYER_MAJOR_OUTPUTS = ("cls_logits", "box_code", "seg_logits")
+
+
+def example_keys(rng: jax.Array, step: jax.Array, indices: jax.Array) -> jax.Array:
+    """keys [n]: fold_in(fold_in(rng, step), i) for the global example indices [n].
+
+    The key of an example depends on the step and its place in the global batch only, not
+    on the device or process that holds it: one device, jit over a mesh and pmap draw the
+    same dropout masks and GridMasks for the same global batch.
+    """
+    step_key = jax.random.fold_in(rng, step)
+    return jax.vmap(lambda i: jax.random.fold_in(step_key, i))(indices)
+
+
+@contextlib.contextmanager
+def _deformable_chunks_per_example(batch: int):
+    """Divide the deformable op's gather budget by `batch` while a forward is vmapped over
+    the batch: the op sizes its chunks for one example there, and vmap makes every chunk
+    `batch` times larger (on CPU, cache-sized chunks are the fast ones)."""
+    from bevjax.ops import deformable
+
+    saved = deformable.CHUNK_ELEMENTS
+    budget = saved
+    if budget is None:
+        budget = deformable._CHUNK_ELEMENTS_BY_BACKEND.get(
+            jax.default_backend(), deformable._CHUNK_ELEMENTS_ACCELERATOR
+        )
+    deformable.CHUNK_ELEMENTS = max(1, budget // max(1, batch))
+    try:
+        yield
+    finally:
+        deformable.CHUNK_ELEMENTS = saved
+
+
 def model_forward(config: ml_collections.ConfigDict) -> ForwardFn:
     """The BEVFormer clip forward of `bevjax.model`: each clip starts from a reset state,
-    history frames run forward-only inside `encode_clip`, the last frame is trained."""
+    history frames run forward-only inside `encode_clip`, the last frame is trained.
+
+    forward(variables, clip [B, T, ...], keys [B] or None, *, train): when training draws
+    randomness (dropout, GridMask) the forward is vmapped over the clips, each with its
+    own key, so an example's masks do not depend on its batch neighbours or device;
+    otherwise the batch runs as one (keys unused).
+    """
     from bevjax import model  # model -> losses -> train: imported here, used at trace time
 
-    def forward(variables, clip, rng, *, train=True):
-        batch = clip["images"].shape[0]
-        state = model.init_state(config, batch)
+    m = config.model
+
+    def batched(variables, clip, rng, train):
+        state = model.init_state(config, clip["images"].shape[0])
         outputs, _ = model.encode_clip(variables, clip, state, config=config, train=train, rng=rng)
         return outputs
+
+    def forward(variables, clip, keys, *, train=True):
+        random = train and (m.dropout > 0 or m.grid_mask_prob > 0)
+        if not random or keys is None:  # keys None with randomness on: frame_step says so
+            return batched(variables, clip, None, train)
+        frames = {k: clip[k] for k in model.FRAME_KEYS}
+        batch = frames["images"].shape[0]
+        if keys.shape != (batch,):
+            raise ValueError(f"forward: keys {keys.shape}, expected one per clip ({batch},)")
+
+        def one_clip(example, key):
+            outputs = batched(variables, jax.tree.map(lambda x: x[None], example), key, train)
+            axes = {k: 1 if k in _LAYER_MAJOR_OUTPUTS else 0 for k in outputs}
+            return {
+                k: jax.tree.map(functools.partial(jnp.squeeze, axis=axes[k]), v)
+                for k, v in outputs.items()
+            }
+
+        with _deformable_chunks_per_example(batch):
+            outputs = jax.vmap(one_clip)(frames, keys)
+        return {
+            k: jnp.moveaxis(v, 0, 1) if k in _LAYER_MAJOR_OUTPUTS else v for k, v in outputs.items()
+        }
 
     return forward
 
@@ -377,12 +446,14 @@ def train_step(
     A non-finite loss or gradient skips the update (parameters and optimiser state kept)
     and is counted; `step` always advances.
     """
-    rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
-    if axis_name is not None:  # independent dropout per device
-        rng = jax.random.fold_in(rng, lax.axis_index(axis_name))
+    local_batch = batch["images"].shape[0]
+    first = 0 if axis_name is None else lax.axis_index(axis_name) * local_batch
+    keys = example_keys(
+        jax.random.wrap_key_data(state.rng), state.step, first + jnp.arange(local_batch)
+    )
 
     def loss_fn(params):
-        outputs = forward({"params": params, **state.model_state}, batch, rng, train=True)
+        outputs = forward({"params": params, **state.model_state}, batch, keys, train=True)
         return clip_loss(outputs, batch, config, axis_name=axis_name, mesh=mesh)
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)

@@ -1,7 +1,9 @@
 """The train step of the real BEVFormer (nano, shrunk) under every parallel mode.
 
 One step on a global batch of 8 clips gives the same loss and updated parameters (1e-5
-relative) on one device, jit-sharded over 8 fake CPU devices and pmap over 8.
+relative) on one device, jit-sharded over 8 fake CPU devices and pmap over 8, with
+dropout and GridMask on: each example's masks come from its own key
+(`train.example_keys`), not from the device it lands on.
 """
 
 import jax
@@ -18,8 +20,8 @@ BATCH, FRAMES, MAX_GT = 8, 2, 5
 
 
 def tiny_nano_config():
-    """The mini config shrunk further so that three compilations stay fast; dropout off so
-    the three modes see the same computation (their dropout masks would differ)."""
+    """The mini config shrunk further so that three compilations stay fast; dropout and
+    GridMask on (the per-example keys must make them layout-independent)."""
     config = mini.mini_config(
         image_hw=(32, 64),
         cnn_widths=(8, 8, 16, 16),
@@ -30,7 +32,8 @@ def tiny_nano_config():
         num_queries=12,
         max_detections=300,  # nano's (decoding is not part of the train step)
         sca_capacity=0,
-        dropout=0.0,
+        dropout=0.1,
+        grid_mask_prob=0.7,
         heatmap_head=True,  # its losses are normalised over the global batch too
         heatmap_velocity=True,
         seg_head=True,  # its loss is a mean over the global batch
@@ -98,21 +101,28 @@ def test_one_device_jit8_pmap8_same_step_real_model(num_fake_devices):
     )
     host_batch = random_clips(config, np.random.default_rng(0))
     results = {}
+
+    def run(step, mesh, mode, seed):
+        state = train.create_train_state(variables, tx, jax.random.key_data(jax.random.key(seed)))
+        state, metrics = step(
+            train.place_state(state, mesh, mode), train.shard_batch(host_batch, mesh, mode)
+        )
+        return jax.tree.map(
+            np.asarray,
+            train.unreplicate((state.params, state.opt_state[0], metrics["loss"]), mode),
+        )
+
     for name, mode, devices in (("one", "jit", 1), ("jit8", "jit", 8), ("pmap8", "pmap", 8)):
         run_config = config.copy_and_resolve_references()
         run_config.parallel.mode, run_config.parallel.num_devices = mode, devices
         mesh = train.make_mesh(run_config)
         step = train.make_train_step(run_config, tx, mesh)
-        state = train.create_train_state(variables, tx, jax.random.key_data(jax.random.key(1)))
-        state, metrics = step(
-            train.place_state(state, mesh, mode), train.shard_batch(host_batch, mesh, mode)
-        )
-        results[name] = jax.tree.map(
-            np.asarray,
-            train.unreplicate((state.params, state.opt_state[0], metrics["loss"]), mode),
-        )
+        results[name] = run(step, mesh, mode, seed=1)
+        if name == "one":  # the randomness is real: another key, another loss
+            other_seed_loss = run(step, mesh, mode, seed=2)[2]
     params_1, grads_1, loss_1 = results["one"]
     assert np.isfinite(loss_1) and loss_1 > 0
+    assert abs(other_seed_loss - loss_1) > 1e-4 * abs(loss_1)
     moved = jax.tree.map(lambda a, b: float(np.abs(a - b).max()), params_1, variables["params"])
     assert max(jax.tree.leaves(moved)) > 0
     grad_scale = max(float(np.abs(g).max()) for g in jax.tree.leaves(grads_1))
