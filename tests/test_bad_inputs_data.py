@@ -110,6 +110,95 @@ def test_a_record_that_is_not_an_object_names_its_index(small_synthetic_dataset,
         NuScenesSource(root, VERSION)
 
 
+def _read_all(root: str) -> None:
+    source = NuScenesSource(root, VERSION)
+    for i in range(len(source)):
+        source[i]
+
+
+def test_a_non_integer_point_count_names_file_record_and_field(small_synthetic_dataset, tmp_path):
+    """int('many') was a bare ValueError without a file or record."""
+    root = _tables_copy(small_synthetic_dataset, tmp_path)
+    record = _edit_table(
+        root, "sample_annotation", lambda rows: rows[1].update(num_lidar_pts="many") or rows[1]
+    )
+    with pytest.raises(DataFormatError) as err:
+        _read_all(root)
+    message = str(err.value)
+    assert "sample_annotation.json" in message and record["token"] in message
+    assert "num_lidar_pts='many', expected an integer" in message
+
+
+def test_a_non_integer_visibility_level_names_the_visibility_record_and_referrer(
+    small_synthetic_dataset, tmp_path
+):
+    root = _tables_copy(small_synthetic_dataset, tmp_path)
+    level = _edit_table(root, "visibility", lambda rows: rows[-1])["token"]
+    _edit_table(root, "visibility", lambda rows: rows[-1].update(token="high"))
+    referrers = []
+
+    def rename(rows):
+        for row in rows:
+            if row.get("visibility_token") == level:
+                row["visibility_token"] = "high"
+                referrers.append(row["token"])
+
+    _edit_table(root, "sample_annotation", rename)
+    assert referrers
+    with pytest.raises(DataFormatError) as err:
+        _read_all(root)
+    message = str(err.value)
+    assert "visibility.json" in message and "token='high', expected an integer" in message
+    assert "referenced by sample_annotation" in message and any(t in message for t in referrers)
+
+
+# ------------------------------------------------------------------ MCAP detections
+def test_detections_over_a_copied_log_are_merged_in_log_time_order(tmp_path):
+    """The copy came first and every detection after it: a viewer or reader that streams
+    the file saw the detections only after the whole log. Detections written in any
+    order land in log-time order, after the input's messages of the same time."""
+    from mcap.reader import make_reader
+
+    from bevjax.data import mcap_io
+
+    source_path = write_scene(str(tmp_path / "in.mcap"), 3)
+    source = McapSource(source_path)
+    times = [int(source[k]["log_time_ns"]) for k in range(3)]
+    out = str(tmp_path / "out.mcap")
+    box = np.array([[1.0, 2.0, 0.0, 2.0, 4.0, 1.5, 0.3, 0.0, 0.0]])
+    with mcap_io.McapDetectionWriter(out, copy_from=source_path) as writer:
+        for t in (times[2], times[0], times[1]):
+            writer.write(t, box, [0.5], [0], np.eye(4))
+    with open(out, "rb") as f:
+        records = [
+            (message.log_time, channel.topic)
+            for _, channel, message in make_reader(f).iter_messages(log_time_order=False)
+        ]
+    log_times = [t for t, _ in records]
+    assert log_times == sorted(log_times)
+    detections = [i for i, (_, topic) in enumerate(records) if topic == mcap_io.DETECTION_TOPIC]
+    assert [records[i][0] for i in detections] == times
+    for i in detections:  # after every input message of its log time, before later ones
+        assert all(t <= records[i][0] for t, _ in records[:i])
+    with open(source_path, "rb") as f:
+        assert len(records) - 3 == sum(1 for _ in make_reader(f).iter_messages())
+
+
+def test_detections_without_a_copy_are_written_in_log_time_order(tmp_path):
+    from mcap.reader import make_reader
+
+    from bevjax.data import mcap_io
+
+    out = str(tmp_path / "alone.mcap")
+    box = np.array([[1.0, 2.0, 0.0, 2.0, 4.0, 1.5, 0.3, 0.0, 0.0]])
+    with mcap_io.McapDetectionWriter(out) as writer:
+        for t in (30, 10, 20):
+            writer.write(t, box, [0.5], [0], np.eye(4))
+    with open(out, "rb") as f:
+        times = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert times == [10, 20, 30]
+
+
 # ------------------------------------------------------------------ JPEG
 def _jpeg() -> bytes:
     """A real JPEG (opencv's encoder) of a smooth random 96x160 image."""

@@ -1340,18 +1340,38 @@ class McapDetectionWriter:
 
     Args:
       path: output file.
-      copy_from: an input MCAP whose messages are copied first (so a viewer shows the
-        detections over the camera streams).
+      copy_from: an input MCAP whose messages are copied too (so a viewer shows the
+        detections over the camera streams), merged with the detections by log time at
+        `close`: the output is in log-time order wherever the input is (a detection
+        follows the input's messages of the same log time).
     """
 
     def __init__(self, path: str, copy_from: str | None = None, topic: str = DETECTION_TOPIC):
         self.topic = topic
         self.raw = _RawWriter(path)
-        if copy_from is not None:
-            self._copy(copy_from)
+        self.copy_from = copy_from
+        if copy_from is not None and not os.path.isfile(copy_from):
+            self.raw.close()
+            raise FileNotFoundError(f"McapDetectionWriter: copy_from {copy_from} does not exist")
+        # (log_time_ns, SceneUpdate) in call order; written at close, merged with the copy.
+        self._pending: list[tuple[int, SceneUpdate]] = []
+
+    def _flush_pending(self, up_to: int | None) -> None:
+        """Write the pending detections with log time <= up_to (None: all), in log-time
+        order (stable: equal times keep their call order)."""
+        if not self._pending:
+            return
+        self._pending.sort(key=lambda item: item[0])  # stable
+        count = len(self._pending)
+        if up_to is not None:
+            count = next((i for i, (t, _) in enumerate(self._pending) if t > up_to), count)
+        for log_time, update in self._pending[:count]:
+            self.raw.write(self.topic, update, log_time)
+        del self._pending[:count]
 
     def _copy(self, source: str) -> None:
-        """Every message, metadata record and attachment of `source`, in file order
+        """Every message, metadata record and attachment of `source`, in file order, with
+        the pending detections written before the first message of a later log time
         (`_DataSection`: a damaged input raises McapFormatError naming it)."""
         writer = self.raw.writer
         schemas, channels = {}, {}
@@ -1382,6 +1402,7 @@ class McapDetectionWriter:
                             0 if schema is None else schemas[schema.id],
                             dict(channel.metadata),
                         )
+                    self._flush_pending(int(record.log_time) - 1)
                     writer.add_message(
                         channels[channel.id],
                         record.log_time,
@@ -1436,13 +1457,23 @@ class McapDetectionWriter:
             score_text.append(f"{scores[k]:.4f}")
         entity.metadata.append(KeyValuePair(key="classes", value=",".join(classes)))
         entity.metadata.append(KeyValuePair(key="scores", value=",".join(score_text)))
-        self.raw.write(self.topic, SceneUpdate(entities=[entity]), log_time_ns)
+        self._pending.append((int(log_time_ns), SceneUpdate(entities=[entity])))
 
-    def close(self) -> None:
-        self.raw.close()
+    def close(self, copy: bool = True) -> None:
+        """Copy the input (merged with the detections by log time) and finish the file;
+        `copy=False` (an exception left the `with` block) only finishes it."""
+        try:
+            if copy and self.copy_from is not None:
+                self._copy(self.copy_from)
+            if copy:
+                self._flush_pending(None)
+        finally:
+            self._pending = []
+            self.copy_from = None
+            self.raw.close()
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(copy=exc_type is None)

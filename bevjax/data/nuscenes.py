@@ -133,6 +133,23 @@ class _Tables:
                 f"{self.path(table)}: record {record.get('token')!r} has no field {key!r}"
             ) from None
 
+    def integer(
+        self, table: str, record: dict, key: str, default: int | None = None, referrer: str = ""
+    ) -> int:
+        """Field `key` of `record` as an int (`default` when absent, if given); a value that
+        is not an integer (a string of digits counts) raises naming file, record and field."""
+        value = record.get(key, default) if default is not None else self.field(table, record, key)
+        try:
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError
+            return int(value)
+        except (TypeError, ValueError, OverflowError):
+            by = f" (referenced by {referrer})" if referrer else ""
+            raise DataFormatError(
+                f"{self.path(table)}: record {record.get('token')!r} has {key}={value!r}, "
+                f"expected an integer{by}"
+            ) from None
+
     def numbers(
         self, table: str, records: Sequence[dict], key: str, shape: tuple[int, ...]
     ) -> np.ndarray:
@@ -568,8 +585,12 @@ def _ground_truth(lookups: _Lookups, anns: list[dict], bev2global: np.ndarray) -
         inst[m] = lookups.instance_index[ann["instance_token"]]
         attrs[m] = lookups.attribute(ann, ref)
         if ann.get("visibility_token"):
-            vis[m] = int(tables.get("visibility", ann["visibility_token"], referrer=ref)["token"])
-        num_pts[m] = int(ann.get("num_lidar_pts", 0)) + int(ann.get("num_radar_pts", 0))
+            # The visibility level is the visibility record's token ('1' .. '4').
+            level = tables.get("visibility", ann["visibility_token"], referrer=ref)
+            vis[m] = tables.integer("visibility", level, "token", referrer=ref)
+        num_pts[m] = tables.integer("sample_annotation", ann, "num_lidar_pts", 0) + tables.integer(
+            "sample_annotation", ann, "num_radar_pts", 0
+        )
     boxes = global_boxes_to_bev(translation, size, rotation, velocity, bev2global)
     return {
         "gt_boxes": boxes.astype(np.float32),
