@@ -213,6 +213,47 @@ def _data_state_to_json(data_state: Any) -> dict[str, Any]:
     return {"kind": "json", "value": json.loads(json.dumps(data_state))}
 
 
+def _gather_data_states(data_state: Any) -> dict[str, Any]:
+    """The JSON data state to save: this process's iterator state, or under N processes
+    {'kind': 'per_process', 'value': [state of process 0, ..., N - 1]} (each process
+    reads its own slice of the data, so each has its own position)."""
+    stored = _data_state_to_json(data_state)
+    if jax.process_count() == 1:
+        return stored
+    from jax.experimental import multihost_utils
+
+    text = np.frombuffer(json.dumps(stored).encode("utf-8"), np.uint8)
+    lengths = multihost_utils.process_allgather(np.int32(text.size))
+    padded = np.zeros(int(np.max(lengths)), np.uint8)
+    padded[: text.size] = text
+    rows = multihost_utils.process_allgather(padded)
+    value = [
+        json.loads(bytes(row[: int(n)]).decode("utf-8"))
+        for row, n in zip(rows, np.asarray(lengths).reshape(-1), strict=True)
+    ]
+    return {"kind": "per_process", "value": value}
+
+
+def _data_state_of_this_process(stored: Mapping[str, Any], where: str) -> Any:
+    """This process's iterator state from what `_gather_data_states` saved; a checkpoint
+    saved by another number of processes is refused (its positions are per process)."""
+    processes = jax.process_count()
+    if stored.get("kind") == "per_process":
+        states = stored["value"]
+        if len(states) != processes:
+            raise CheckpointError(
+                f"{where}: the data positions were saved by {len(states)} processes, this run "
+                f"has {processes}; resume with {len(states)} processes (or start a new workdir)"
+            )
+        return _data_state_from_json(states[jax.process_index()])
+    if processes > 1 and stored.get("kind") != "none":
+        raise CheckpointError(
+            f"{where}: the data position was saved by one process, this run has {processes}; "
+            "resume it with one process (or start a new workdir)"
+        )
+    return _data_state_from_json(stored)
+
+
 def _data_state_from_json(stored: Mapping[str, Any]) -> Any:
     kind = stored.get("kind")
     if kind == "none":
@@ -228,7 +269,9 @@ def _data_state_from_json(stored: Mapping[str, Any]) -> Any:
 class Checkpointer:
     """orbax `CheckpointManager`: asynchronous, atomic (written to a temporary directory
     and renamed when complete, so an interrupted save is never listed), keeping the last
-    `keep` steps. Each checkpoint holds the `TrainState` and the data iterator state.
+    `keep` steps. Each checkpoint holds the `TrainState` and the data iterator state
+    (under multi-process one per process, in the one JSON item that process 0 writes;
+    every process calls `save` and `restore`).
 
     Once a save has completed, the SHA-256 of each of its files goes to
     `DIRECTORY/bevjax_sha256/STEP.json`; `restore` checks them first, so a flipped byte
@@ -315,7 +358,7 @@ class Checkpointer:
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state),
-                data=ocp.args.JsonSave(_data_state_to_json(data_state)),
+                data=ocp.args.JsonSave(_gather_data_states(data_state)),
             ),
             force=True,
         )
@@ -342,7 +385,8 @@ class Checkpointer:
                 data=ocp.args.JsonRestore(),
             ),
         )
-        return restored["state"], _data_state_from_json(restored["data"])
+        where = f"checkpoint {self.directory}/{step}"
+        return restored["state"], _data_state_of_this_process(restored["data"], where)
 
     def _check_params_fit(self, step: int, abstract_state: Any) -> None:
         """The stored parameters against the ones `abstract_state` expects, from the

@@ -53,26 +53,88 @@ class NonFiniteError(RuntimeError):
 # ---------------------------------------------------------------------------- mesh
 def maybe_initialize_distributed(config: ml_collections.ConfigDict) -> None:
     """`jax.distributed.initialize()` when `config.parallel.distributed` is set or the
-    environment says BEVJAX_DISTRIBUTED=1 (cluster settings come from the environment,
-    e.g. SLURM or the JAX_COORDINATOR_ADDRESS / process id variables)."""
-    wanted = bool(config.parallel.get("distributed", False))
+    environment says BEVJAX_DISTRIBUTED=1, before anything touches a device.
+
+    Its arguments come from config.parallel.coordinator_address / num_processes /
+    process_id where set ('' / -1: JAX reads JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
+    JAX_PROCESS_ID or detects the cluster, e.g. SLURM). CPU processes talk through gloo.
+    Multi-process runs use jit mode: pmap mode is refused (ValueError).
+    """
+    p = config.parallel
+    wanted = bool(p.get("distributed", False))
     wanted |= os.environ.get("BEVJAX_DISTRIBUTED", "0") not in ("", "0", "false", "False")
     if wanted and not jax.distributed.is_initialized():
-        jax.distributed.initialize()
+        kwargs: dict[str, Any] = {}
+        if p.get("coordinator_address", ""):
+            kwargs["coordinator_address"] = str(p.coordinator_address)
+        if int(p.get("num_processes", -1)) >= 0:
+            kwargs["num_processes"] = int(p.num_processes)
+        if int(p.get("process_id", -1)) >= 0:
+            kwargs["process_id"] = int(p.process_id)
+        # Cross-process collectives of CPU devices (tests, CPU clusters); GPUs use NCCL.
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(**kwargs)
+    if jax.process_count() > 1 and p.mode != "jit":
+        raise ValueError(
+            f"config.parallel.mode={p.mode!r} with {jax.process_count()} processes: "
+            "multi-process runs use mode 'jit' (a global mesh; pmap spans one process only)"
+        )
+
+
+_barriers = {"count": 0}
+
+
+def wait_for_all_processes(name: str, timeout_s: float = 3600.0) -> None:
+    """Block until every process reaches this point (no-op with one process).
+
+    A barrier of the coordination service, not a device collective: gloo aborts a
+    collective whose peer arrives more than ~30 s late, so phases whose length differs
+    between processes (compilation, process 0's evaluation and dataset generation) end
+    here before the next collective.
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the coordination client (orbax uses it too)
+
+    _barriers["count"] += 1
+    key = f"bevjax_{name}_{_barriers['count']}"
+    distributed.global_state.client.wait_at_barrier(key, int(timeout_s * 1000))
 
 
 def make_mesh(config: ml_collections.ConfigDict) -> Mesh:
-    """A 1-D mesh with axis 'data' over `config.parallel.num_devices` devices (0: all)."""
+    """A 1-D mesh with axis 'data' over `config.parallel.num_devices` devices (0: all).
+
+    Under multi-process the mesh spans every device of every process, process by process
+    (process p holds mesh positions [p d, (p + 1) d)), so that process p's batch rows are
+    rows [p B, (p + 1) B) of the global batch, as `shard_batch` and the loader assume.
+    """
     num = int(config.parallel.get("num_devices", 0)) or jax.device_count()
     if num > jax.device_count():
         raise ValueError(
             f"config.parallel.num_devices={num} but only {jax.device_count()} devices exist"
         )
+    if jax.process_count() > 1 and num != jax.device_count():
+        raise ValueError(
+            f"config.parallel.num_devices={num}: a run of {jax.process_count()} processes "
+            f"uses all {jax.device_count()} devices (set 0)"
+        )
+    devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))[:num]
     # Auto axes (the pjit model): shardings are placed on inputs and outputs and XLA
     # propagates them, so model code needs no sharding annotations.
-    return jax.make_mesh(
-        (num,), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=jax.devices()[:num]
-    )
+    mesh = jax.make_mesh((num,), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=devices)
+    check_process_contiguous(mesh)
+    return mesh
+
+
+def check_process_contiguous(mesh: Mesh) -> None:
+    """Each process's devices form one block of the mesh, blocks in process order."""
+    processes = [d.process_index for d in mesh.devices.flat]
+    blocks = [p for i, p in enumerate(processes) if i == 0 or p != processes[i - 1]]
+    if blocks != sorted(set(processes)):
+        raise ValueError(
+            f"mesh devices are not process-contiguous (process of each mesh position: "
+            f"{processes}); every process must hold one block of the 'data' axis, in order"
+        )
 
 
 def replicated_sharding(mesh: Mesh) -> NamedSharding:
@@ -515,13 +577,36 @@ def make_train_step(
 
 def place_state(state: TrainState, mesh: Mesh, mode: str) -> TrainState:
     """A host or single-device state laid out for `mode`: replicated over the mesh (jit)
-    or stacked once per local device (pmap)."""
+    or stacked once per local device (pmap). Under multi-process every process passes the
+    same values (the same seed, or the same restored checkpoint)."""
     if mode == "jit":
-        return jax.device_put(state, replicated_sharding(mesh))
+        replicated = replicated_sharding(mesh)
+        if jax.process_count() == 1:
+            return jax.device_put(state, replicated)
+
+        def place(x):
+            if isinstance(x, jax.Array) and x.sharding == replicated:
+                return x
+            return jax.make_array_from_process_local_data(replicated, np.asarray(local_copy(x)))
+
+        return jax.tree.map(place, state)
     num_local = len(_local_mesh_devices(mesh))
     return jax.tree.map(
         lambda x: np.broadcast_to(np.asarray(x)[None], (num_local,) + x.shape), state
     )
+
+
+def local_copy(tree: PyTree) -> PyTree:
+    """Replicated global arrays -> this process's copy (its first addressable shard), so
+    that one process alone can read them (process 0's evaluation, logged metrics);
+    other leaves unchanged."""
+
+    def local(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return x.addressable_data(0)
+        return x
+
+    return jax.tree.map(local, tree)
 
 
 def unreplicate(tree: PyTree, mode: str) -> PyTree:

@@ -5,7 +5,19 @@
 
 Flags and wiring only: `bevjax.loop.train_and_evaluate(config, workdir)` is the loop
 (resume, checkpoints, evaluations, metric logs; its docstring lists what the workdir
-collects). Multi-host: pass --distributed (or set BEVJAX_DISTRIBUTED=1) on every host.
+collects).
+
+Multi-host: start one process per host (or per group of local devices) with the same
+flags and workdir (a shared file system), plus --distributed (or BEVJAX_DISTRIBUTED=1)
+and either JAX's environment (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
+JAX_PROCESS_ID; or a detected cluster such as SLURM) or the config fields:
+
+  python -m experiments.train --config experiments/configs/synthetic.py:smoke \
+      --config.parallel.distributed=True --config.parallel.coordinator_address=HOST:PORT \
+      --config.parallel.num_processes=2 --config.parallel.process_id=I --workdir runs/x
+
+Mode 'jit' only (pmap is refused); CPU processes use gloo collectives. Two processes of
+four devices train like one process of eight (tests/test_multihost.py).
 """
 
 from __future__ import annotations

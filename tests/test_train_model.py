@@ -3,7 +3,8 @@
 One step on a global batch of 8 clips gives the same loss and updated parameters (1e-5
 relative) on one device, jit-sharded over 8 fake CPU devices and pmap over 8, with
 dropout and GridMask on: each example's masks come from its own key
-(`train.example_keys`), not from the device it lands on.
+(`train.example_keys`), not from the device it lands on. The one-device step also runs
+three steps under jax_debug_nans (with the suite's strict dtype promotion).
 """
 
 import jax
@@ -83,6 +84,19 @@ def _record_gradients() -> optax.GradientTransformation:
     )
 
 
+def _three_steps_under_debug_nans(step, variables, tx, host_batch):
+    """Three steps of the compiled one-device step with jax_debug_nans on (and, as in the
+    whole suite, strict dtype promotion): no NaN in anything the step returns, and the
+    loss stays finite while the parameters move."""
+    state = train.create_train_state(variables, tx, jax.random.key_data(jax.random.key(3)))
+    batch = {k: jnp.asarray(v) for k, v in train.device_batch(host_batch).items()}
+    with jax.debug_nans(True):
+        for _ in range(3):
+            state, metrics = step(state, batch)
+            assert bool(metrics["finite"]) and np.isfinite(float(metrics["loss"]))
+    assert int(state.step) == 3 and int(state.nonfinite_total) == 0
+
+
 def test_one_device_jit8_pmap8_same_step_real_model(num_fake_devices):
     """Same loss, gradients and updated parameters under the three modes.
 
@@ -120,6 +134,7 @@ def test_one_device_jit8_pmap8_same_step_real_model(num_fake_devices):
         results[name] = run(step, mesh, mode, seed=1)
         if name == "one":  # the randomness is real: another key, another loss
             other_seed_loss = run(step, mesh, mode, seed=2)[2]
+            _three_steps_under_debug_nans(step, variables, tx, host_batch)
     params_1, grads_1, loss_1 = results["one"]
     assert np.isfinite(loss_1) and loss_1 > 0
     assert abs(other_seed_loss - loss_1) > 1e-4 * abs(loss_1)

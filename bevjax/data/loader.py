@@ -1,7 +1,10 @@
 """The grain input pipeline: clips from any frame source, batched to `[B, T, ...]`.
 
 Training (`make_train_loader`): a `grain.python.DataLoader` over the source's frames,
-shuffled by seed, sharded per host, repeated forever. Each record (a current frame) is
+shuffled by seed, sharded per host, repeated forever. One process reads the seed's global
+order; under N processes, process p reads its slice [p B, (p + 1) B) of every global batch
+of that same order (`ProcessSliceSampler`), so the global batches, and the per-record
+augmentation draws, do not depend on the number of processes. Each record (a current frame) is
 turned into a clip in a worker process (`ClipTransform`, a grain RandomMap: the history
 frames of SPEC 5, decoding, the transforms, GT filtering and padding), then batched.
 `config.data.clip_sampling` picks how the history is drawn (`clips.CLIP_SAMPLINGS`):
@@ -27,7 +30,8 @@ Training batch (per host, `B = config.train.batch_size // shard_count`):
   can_bus is float32 here in either layout (`config.model.can_bus_mode`); the sources
   keep the 'reference' layout's absolute world pose in float64.
 
-Evaluation (`make_eval_iterator`): every frame once, scenes in time order, dealt to `B`
+Evaluation (`make_eval_iterator`): every frame once (unsharded unless shards are given:
+under multi-host, process 0 evaluates everything), scenes in time order, dealt to `B`
 lanes (`clips.evaluation_lanes`), yielding frame batches `[B, ...]` with `valid [B]`,
 `gt_count [B]` and `gt_truncated [B]` (always 0: evaluation pads to the largest count);
 it keeps the sources' float64 `bev2global` / `ego_translation` (and the 'reference'
@@ -245,6 +249,47 @@ class ClipTransform(grain.RandomMapTransform):
         return {k: np.stack([fr[k] for fr in out]) for k in out[-1]}
 
 
+class ProcessSliceSampler:
+    """The training order of process `shard_index` of `shard_count`: local position i is
+    position (i // B) * B * shard_count + shard_index * B + i % B of the one-process order
+    (`grain.IndexSampler`, shuffled by `seed`), B the per-process batch. Records keep the
+    global position's random generator, so augmentation follows the record's place in
+    the global order, not the process that reads it.
+
+    Only for shard_count > 1: one process keeps the plain IndexSampler, whose repr and
+    positions its existing checkpoints store.
+    """
+
+    def __init__(self, num_records: int, seed: int, shard_index: int, shard_count: int, batch: int):
+        self._order = grain.IndexSampler(
+            num_records=num_records,
+            shard_options=grain.NoSharding(),
+            shuffle=True,
+            num_epochs=None,
+            seed=seed,
+        )
+        self.num_records, self.seed = num_records, seed
+        self.shard_index, self.shard_count, self.batch = shard_index, shard_count, batch
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+    def global_position(self, index: int) -> int:
+        step, offset = divmod(int(index), self.batch)
+        return (step * self.shard_count + self.shard_index) * self.batch + offset
+
+    def __getitem__(self, index: int):
+        record = self._order[self.global_position(index)]
+        return type(record)(index=int(index), record_key=record.record_key, rng=record.rng)
+
+    def __repr__(self) -> str:  # grain checks it against a restored iterator state
+        return (
+            f"ProcessSliceSampler(num_records={self.num_records}, seed={self.seed}, "
+            f"shard_index={self.shard_index}, shard_count={self.shard_count}, "
+            f"batch={self.batch})"
+        )
+
+
 def _shards(shard_index: int | None, shard_count: int | None) -> tuple[int, int]:
     if shard_index is None or shard_count is None:
         import jax  # main process only
@@ -291,7 +336,8 @@ def make_train_loader(
     """The training DataLoader over `source` (any random-access frame source).
 
     Shards default to (jax.process_index(), jax.process_count()). The per-host batch is
-    `config.train.batch_size // shard_count`. `iter(loader)` yields batches forever.
+    `config.train.batch_size // shard_count`, this shard's slice of each global batch
+    (`ProcessSliceSampler`). `iter(loader)` yields batches forever.
     """
     shard_index, shard_count = _shards(shard_index, shard_count)
     _check_flip(config, source)
@@ -303,18 +349,22 @@ def make_train_loader(
     if len(source) == 0:
         raise ValueError("the frame source is empty")
     data = config.data
-    sampler = grain.IndexSampler(
-        num_records=len(source),
-        shard_options=grain.ShardOptions(
-            shard_index=shard_index, shard_count=shard_count, drop_remainder=True
-        ),
-        shuffle=True,
-        num_epochs=None,
-        seed=int(seed) % 2**32,
-    )
+    local_batch = global_batch // shard_count
+    if shard_count == 1:  # as before multi-host support: existing checkpoints stay valid
+        sampler = grain.IndexSampler(
+            num_records=len(source),
+            shard_options=grain.ShardOptions(shard_index=0, shard_count=1, drop_remainder=True),
+            shuffle=True,
+            num_epochs=None,
+            seed=int(seed) % 2**32,
+        )
+    else:
+        sampler = ProcessSliceSampler(
+            len(source), int(seed) % 2**32, shard_index, shard_count, local_batch
+        )
     operations = [
         ClipTransform(source, data, int(config.train.clip_length), int(data.clip_window)),
-        grain.Batch(batch_size=global_batch // shard_count, drop_remainder=True),
+        grain.Batch(batch_size=local_batch, drop_remainder=True),
     ]
     workers = int(data.get("num_workers", 0)) if worker_count is None else worker_count
     if workers > 0:
@@ -328,6 +378,8 @@ def make_train_loader(
         data_source=_FrameIndices(len(source)),
         sampler=sampler,
         operations=operations,
+        # The sampler already gives this process's records: grain must not shard again.
+        shard_options=grain.ShardOptions(shard_index=0, shard_count=1, drop_remainder=True),
         worker_count=workers,
         worker_buffer_size=int(data.get("worker_buffer_size", 2)),
         # grain's defaults (16 threads, 500 records ahead) suit tiny records; a record here
@@ -349,11 +401,15 @@ def make_eval_iterator(
 ) -> Iterator[dict]:
     """Frame batches `[B, ...]` in streaming order: every frame of this shard once.
 
+    Unsharded (every frame) unless `shard_index` and `shard_count` are given: evaluation
+    gathers no results across processes, so under multi-host process 0 evaluates all.
     Scenes are split over shards (round robin by scene), then dealt to B lanes; a lane's
     padding steps repeat its last frame with `valid False` (and scene_id -1). No random
     augmentation; resize and pad as in training. GT is padded (not filtered: evaluation
     applies its own filters) to `config.data.max_gt_eval` (default: the most in a frame).
     """
+    if shard_index is None and shard_count is None:
+        shard_index, shard_count = 0, 1
     shard_index, shard_count = _shards(shard_index, shard_count)
     batch = int(batch_size or config.get("eval", {}).get("batch_size", 1) or 1)
     scene_ids = np.asarray(source.scene_ids)

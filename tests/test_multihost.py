@@ -1,0 +1,172 @@
+"""Multi-host training: 2 processes x 2 CPU devices (jax.distributed over 127.0.0.1, gloo
+collectives) train like one process with 4 devices.
+
+The default test runs `experiments.train` at the smoke preset for 2 steps as 2 processes
+on a fresh world root (process 0 generates it, process 1 waits) and compares the losses
+with a one-process run of the same global batch over 4 devices: every process reads its
+slice of each global batch and every example draws dropout from its own key, so they
+agree to float32 rounding. BEVJAX_SLOW=1 adds a 4-step 2-process run killed after step 3
+and resumed from its step-2 checkpoint (per-process data positions), against the same
+uninterrupted one-process run.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from bevjax import loop
+from bevjax.data import loader
+from experiments.configs import synthetic
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PROCESSES, LOCAL_DEVICES, BATCH = 2, 2, 4
+SLOW = os.environ.get("BEVJAX_SLOW", "0") not in ("", "0")
+
+
+def _config(root, steps):
+    config = synthetic.get_config(f"smoke,steps={steps},root={root}")
+    config.train.batch_size = BATCH
+    config.train.checkpoint_every = 2
+    config.train.log_every = 1
+    return config
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launch(root, workdir, steps):
+    """The 2 processes of one multi-host run (Popen objects, output in workdir/log_P)."""
+    port = _free_port()
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={LOCAL_DEVICES}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(REPO, ".jax_cache")
+    os.makedirs(workdir, exist_ok=True)
+    processes = []
+    for index in range(PROCESSES):
+        command = [
+            sys.executable,
+            "-m",
+            "experiments.train",
+            f"--config=experiments/configs/synthetic.py:smoke,steps={steps},root={root}",
+            f"--config.train.batch_size={BATCH}",
+            "--config.train.checkpoint_every=2",
+            "--config.train.log_every=1",
+            "--config.parallel.num_devices=0",
+            "--config.parallel.distributed=True",
+            f"--config.parallel.coordinator_address=127.0.0.1:{port}",
+            f"--config.parallel.num_processes={PROCESSES}",
+            f"--config.parallel.process_id={index}",
+            f"--workdir={workdir}",
+        ]
+        log = open(os.path.join(workdir, f"log_{index}"), "w")
+        processes.append(
+            subprocess.Popen(command, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+        )
+    return processes
+
+
+def _wait(processes, workdir, timeout=600):
+    deadline = time.time() + timeout
+    for index, process in enumerate(processes):
+        try:
+            process.wait(max(1.0, deadline - time.time()))
+        except subprocess.TimeoutExpired:
+            for p in processes:
+                p.kill()
+            pytest.fail(f"multi-host run timed out:\n{_logs(workdir)}")
+        assert process.returncode == 0, f"process {index} failed:\n{_logs(workdir)}"
+
+
+def _logs(workdir):
+    return "\n".join(
+        open(os.path.join(workdir, f"log_{i}")).read()[-3000:] for i in range(PROCESSES)
+    )
+
+
+def _losses(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        records = [json.loads(line) for line in f if line.strip()]
+    return [(r["step"], r["loss"]) for r in records if "loss" in r]
+
+
+@pytest.fixture(scope="module")
+def one_process_4_devices(tmp_path_factory):
+    """(root, workdir of the 2-process run, its losses, the one-process losses)."""
+    base = tmp_path_factory.mktemp("multihost")
+    root, workdir = str(base / "world"), str(base / "two_processes")
+    steps = 4 if SLOW else 2
+    _wait(_launch(root, workdir, steps=2), workdir)  # generates the world (process 0)
+    config = _config(root, steps)
+    config.parallel.num_devices = PROCESSES * LOCAL_DEVICES
+    reference = str(base / "one_process")
+    loop.train_and_evaluate(config, reference)
+    return root, workdir, _losses(reference)
+
+
+def test_two_processes_train_like_one(one_process_4_devices):
+    root, workdir, reference = one_process_4_devices
+    losses = _losses(workdir)
+    # Process 0 alone writes the metrics: each step once.
+    assert [s for s, _ in losses] == [1, 2]
+    np.testing.assert_allclose(
+        [v for _, v in losses], [v for _, v in reference[:2]], rtol=1e-5, atol=1e-6
+    )
+    with open(os.path.join(workdir, "checkpoints", "2", "data", "metadata")) as f:
+        data_state = json.load(f)
+    assert data_state["kind"] == "per_process" and len(data_state["value"]) == PROCESSES
+    assert os.path.isfile(os.path.join(workdir, "eval_2.json"))
+
+
+def test_process_slices_make_the_one_process_order():
+    """Process p's local position i is global position (i // B) G + p B + i % B, with the
+    record and its random generator of that position."""
+    import grain.python as grain
+
+    order = grain.IndexSampler(
+        num_records=10,
+        shard_options=grain.ShardOptions(0, 1, drop_remainder=True),
+        shuffle=True,
+        num_epochs=None,
+        seed=3,
+    )
+    slices = [loader.ProcessSliceSampler(10, 3, p, 2, 2) for p in range(2)]
+    for step in range(3):
+        for p in range(2):
+            for i in range(2):
+                local, position = step * 2 + i, step * 4 + p * 2 + i
+                got, want = slices[p][local], order[position]
+                assert got.index == local and got.record_key == want.record_key
+                assert got.rng.random() == want.rng.random()
+
+
+@pytest.mark.skipif(not SLOW, reason="BEVJAX_SLOW=1: a killed and resumed 2-process run")
+def test_killed_two_process_run_resumes_like_one_process(one_process_4_devices, tmp_path):
+    root, _, reference = one_process_4_devices
+    workdir = str(tmp_path / "killed")
+    processes = _launch(root, workdir, steps=4)
+    metrics = os.path.join(workdir, "metrics.jsonl")
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        if os.path.isfile(metrics) and any(s == 3 for s, _ in _losses(workdir)):
+            break
+        time.sleep(0.2)
+    for process in processes:
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+    assert os.path.isdir(os.path.join(workdir, "checkpoints", "2"))
+    _wait(_launch(root, workdir, steps=4), workdir)
+    losses = dict(_losses(workdir))  # the resumed run's steps 3 and 4 overwrite
+    np.testing.assert_allclose(
+        [losses[s] for s in (1, 2, 3, 4)], [v for _, v in reference], rtol=1e-5, atol=1e-6
+    )
