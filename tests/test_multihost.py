@@ -170,3 +170,91 @@ def test_killed_two_process_run_resumes_like_one_process(one_process_4_devices, 
     np.testing.assert_allclose(
         [losses[s] for s in (1, 2, 3, 4)], [v for _, v in reference], rtol=1e-5, atol=1e-6
     )
+
+
+# -------------------------------------------------- multi-process rules, one process
+class _Pretend:
+    """jax.process_index / process_count of process `index` of `count` (monkeypatched)."""
+
+    def __init__(self, monkeypatch, index, count):
+        import jax
+
+        monkeypatch.setattr(jax, "process_index", lambda *a: index)
+        monkeypatch.setattr(jax, "process_count", lambda *a: count)
+
+
+def test_pmap_is_refused_under_multi_process(monkeypatch):
+    from bevjax import train
+
+    config = _config("/nonexistent", 2)
+    config.parallel.mode = "pmap"
+    _Pretend(monkeypatch, 0, 2)
+    with pytest.raises(ValueError, match="multi-process runs use mode 'jit'"):
+        train.maybe_initialize_distributed(config)
+
+
+def test_a_mesh_that_is_not_process_contiguous_is_refused():
+    from types import SimpleNamespace
+
+    from bevjax import train
+
+    def mesh(processes):
+        devices = [SimpleNamespace(process_index=p) for p in processes]
+        return SimpleNamespace(devices=np.array(devices, dtype=object))
+
+    train.check_process_contiguous(mesh([0, 0, 1, 1]))
+    for bad in ([0, 1, 0, 1], [1, 1, 0, 0]):
+        with pytest.raises(ValueError, match="not process-contiguous"):
+            train.check_process_contiguous(mesh(bad))
+
+
+def test_data_positions_of_another_process_count_are_refused(monkeypatch):
+    from bevjax import checkpoint
+
+    saved = {"kind": "per_process", "value": [{"kind": "str", "value": f"p{i}"} for i in (0, 1)]}
+    _Pretend(monkeypatch, 1, 2)
+    assert checkpoint._data_state_of_this_process(saved, "ckpt") == "p1"
+    with pytest.raises(checkpoint.CheckpointError, match="saved by one process"):
+        checkpoint._data_state_of_this_process({"kind": "str", "value": "x"}, "ckpt")
+    _Pretend(monkeypatch, 0, 1)
+    with pytest.raises(checkpoint.CheckpointError, match="saved by 2 processes, this run has 1"):
+        checkpoint._data_state_of_this_process(saved, "ckpt")
+    assert checkpoint._data_state_of_this_process({"kind": "str", "value": "x"}, "ckpt") == "x"
+
+
+def test_the_synthetic_world_is_generated_by_process_0_only(monkeypatch):
+    from bevjax import data
+    from bevjax import train as train_lib
+
+    calls = []
+    monkeypatch.setattr(data, "make_source", lambda config, split: calls.append("source"))
+    monkeypatch.setattr(train_lib, "wait_for_all_processes", lambda name: calls.append(name))
+    config = _config("/nonexistent", 2)
+    for index, expected in (
+        (0, ["source", "synthetic_world", "source"]),
+        (1, ["synthetic_world", "source"]),
+    ):
+        calls.clear()
+        _Pretend(monkeypatch, index, 2)
+        loop.make_source_once(config, "train")
+        assert calls == expected, index
+
+
+def test_evaluation_frames_are_not_sharded_by_process(monkeypatch, small_synthetic_dataset):
+    """Process 1 of 2 streams every held-out frame (it used to get half the scenes, whose
+    results nobody gathered); explicit shards still split."""
+    from bevjax.data.nuscenes import NuScenesSource
+    from bevjax.data.synthetic import SYNTHETIC_VERSION
+
+    source = NuScenesSource(small_synthetic_dataset, SYNTHETIC_VERSION)
+    config = synthetic.get_config("smoke")
+    config.data.image_hw = config.data.resize_hw = None
+
+    def frames(**shards):
+        batches = loader.make_eval_iterator(config, source, batch_size=1, **shards)
+        return sorted(int(b["frame_index"][0]) for b in batches if b["valid"][0])
+
+    _Pretend(monkeypatch, 1, 2)
+    assert frames() == list(range(len(source)))
+    half = frames(shard_index=1, shard_count=2)
+    assert 0 < len(half) < len(source)
