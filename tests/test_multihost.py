@@ -1,13 +1,15 @@
 """Multi-host training: 2 processes x 2 CPU devices (jax.distributed over 127.0.0.1, gloo
 collectives) train like one process with 4 devices.
 
-The default test runs `experiments.train` at the smoke preset for 2 steps as 2 processes
-on a fresh world root (process 0 generates it, process 1 waits) and compares the losses
-with a one-process run of the same global batch over 4 devices: every process reads its
-slice of each global batch and every example draws dropout from its own key, so they
-agree to float32 rounding. BEVJAX_SLOW=1 adds a 4-step 2-process run killed after step 3
-and resumed from its step-2 checkpoint (per-process data positions), against the same
-uninterrupted one-process run.
+The default test runs `experiments.train` at the smoke preset (without its optional heads)
+for 2 steps as 2 processes on a fresh world root (process 0 generates it, process 1
+waits): both finish, process 0 alone logs and evaluates, the checkpoint keeps one data
+position per process. BEVJAX_SLOW=1 adds (about 3 more minutes of CPU):
+- the losses against a one-process run of the same global batch over 4 devices: every
+  process reads its slice of each global batch and every example draws dropout from its
+  own key, so they agree to float32 rounding;
+- a 4-step 2-process run killed after step 3 and resumed from its step-2 checkpoint
+  (per-process data positions), against the same uninterrupted one-process run.
 """
 
 import json
@@ -28,13 +30,24 @@ from experiments.configs import synthetic
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PROCESSES, LOCAL_DEVICES, BATCH = 2, 2, 4
 SLOW = os.environ.get("BEVJAX_SLOW", "0") not in ("", "0")
+# The smoke model without its optional heads (fewer ops to compile: three compilations of
+# the step and two of predict are this file's cost); dropout stays on.
+OVERRIDES = {
+    "train.batch_size": BATCH,
+    "train.checkpoint_every": 2,
+    "train.log_every": 1,
+    "model.seg_head": False,
+    "model.heatmap_head": False,
+    "model.heatmap_velocity": False,
+    "model.query_init": "learned",
+}
 
 
 def _config(root, steps):
     config = synthetic.get_config(f"smoke,steps={steps},root={root}")
-    config.train.batch_size = BATCH
-    config.train.checkpoint_every = 2
-    config.train.log_every = 1
+    for key, value in OVERRIDES.items():
+        section, name = key.split(".")
+        setattr(config[section], name, value)
     return config
 
 
@@ -59,9 +72,7 @@ def _launch(root, workdir, steps):
             "-m",
             "experiments.train",
             f"--config=experiments/configs/synthetic.py:smoke,steps={steps},root={root}",
-            f"--config.train.batch_size={BATCH}",
-            "--config.train.checkpoint_every=2",
-            "--config.train.log_every=1",
+            *(f"--config.{key}={value}" for key, value in OVERRIDES.items()),
             "--config.parallel.num_devices=0",
             "--config.parallel.distributed=True",
             f"--config.parallel.coordinator_address=127.0.0.1:{port}",
@@ -101,31 +112,50 @@ def _losses(workdir):
 
 
 @pytest.fixture(scope="module")
-def one_process_4_devices(tmp_path_factory):
-    """(root, workdir of the 2-process run, its losses, the one-process losses)."""
+def two_process_run(tmp_path_factory):
+    """(root, workdir) of a 2-step run of 2 processes on a fresh world root (process 0
+    generates it while process 1 waits)."""
     base = tmp_path_factory.mktemp("multihost")
     root, workdir = str(base / "world"), str(base / "two_processes")
-    steps = 4 if SLOW else 2
-    _wait(_launch(root, workdir, steps=2), workdir)  # generates the world (process 0)
-    config = _config(root, steps)
+    _wait(_launch(root, workdir, steps=2), workdir)
+    return root, workdir
+
+
+@pytest.fixture(scope="module")
+def one_process_losses(two_process_run, tmp_path_factory):
+    """[(step, loss)] of 4 steps of one process over 4 devices, same global batch (steps 1
+    and 2 do not depend on the schedule's length)."""
+    root, _ = two_process_run
+    config = _config(root, 4)
     config.parallel.num_devices = PROCESSES * LOCAL_DEVICES
-    reference = str(base / "one_process")
+    reference = str(tmp_path_factory.mktemp("one_process"))
     loop.train_and_evaluate(config, reference)
-    return root, workdir, _losses(reference)
+    return _losses(reference)
 
 
-def test_two_processes_train_like_one(one_process_4_devices):
-    root, workdir, reference = one_process_4_devices
+def test_two_processes_train_log_once_and_checkpoint_per_process(two_process_run):
+    """The default suite's one multi-host run: both processes finish; process 0 alone
+    writes metrics (each step once) and the evaluation; the checkpoint holds one data
+    position per process."""
+    _, workdir = two_process_run
     losses = _losses(workdir)
-    # Process 0 alone writes the metrics: each step once.
-    assert [s for s, _ in losses] == [1, 2]
-    np.testing.assert_allclose(
-        [v for _, v in losses], [v for _, v in reference[:2]], rtol=1e-5, atol=1e-6
-    )
+    assert [s for s, _ in losses] == [1, 2] and all(np.isfinite(v) for _, v in losses)
     with open(os.path.join(workdir, "checkpoints", "2", "data", "metadata")) as f:
         data_state = json.load(f)
     assert data_state["kind"] == "per_process" and len(data_state["value"]) == PROCESSES
-    assert os.path.isfile(os.path.join(workdir, "eval_2.json"))
+    samplers = [json.loads(state["value"])["sampler"] for state in data_state["value"]]
+    for index, sampler in enumerate(samplers):
+        assert f"shard_index={index}, shard_count={PROCESSES}" in sampler
+    assert [p for p in os.listdir(workdir) if p.startswith("eval_")] == ["eval_2.json"]
+
+
+@pytest.mark.skipif(not SLOW, reason="BEVJAX_SLOW=1: against a one-process run (+2 compiles)")
+def test_two_processes_train_like_one(two_process_run, one_process_losses):
+    _, workdir = two_process_run
+    losses = _losses(workdir)
+    np.testing.assert_allclose(
+        [v for _, v in losses], [v for _, v in one_process_losses[:2]], rtol=1e-5, atol=1e-6
+    )
 
 
 def test_process_slices_make_the_one_process_order():
@@ -151,8 +181,11 @@ def test_process_slices_make_the_one_process_order():
 
 
 @pytest.mark.skipif(not SLOW, reason="BEVJAX_SLOW=1: a killed and resumed 2-process run")
-def test_killed_two_process_run_resumes_like_one_process(one_process_4_devices, tmp_path):
-    root, _, reference = one_process_4_devices
+def test_killed_two_process_run_resumes_like_one_process(
+    two_process_run, one_process_losses, tmp_path
+):
+    root, _ = two_process_run
+    reference = one_process_losses
     workdir = str(tmp_path / "killed")
     processes = _launch(root, workdir, steps=4)
     metrics = os.path.join(workdir, "metrics.jsonl")
