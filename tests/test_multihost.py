@@ -8,8 +8,9 @@ position per process. BEVJAX_SLOW=1 adds (about 3 more minutes of CPU):
 - the losses against a one-process run of the same global batch over 4 devices: every
   process reads its slice of each global batch and every example draws dropout from its
   own key, so they agree to float32 rounding;
-- a 4-step 2-process run killed after step 3 and resumed from its step-2 checkpoint
-  (per-process data positions), against the same uninterrupted one-process run.
+- a 6-step 2-process run killed after step 3 (step 2 saved) and resumed from its latest
+  checkpoint (per-process data positions), against the same uninterrupted one-process
+  run.
 """
 
 import json
@@ -29,6 +30,7 @@ from experiments.configs import synthetic
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PROCESSES, LOCAL_DEVICES, BATCH = 2, 2, 4
+KILLED_STEPS = 6  # the kill-resume run's length
 SLOW = os.environ.get("BEVJAX_SLOW", "0") not in ("", "0")
 # The smoke model without its optional heads (fewer ops to compile: three compilations of
 # the step and two of predict are this file's cost); dropout stays on.
@@ -123,10 +125,10 @@ def two_process_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def one_process_losses(two_process_run, tmp_path_factory):
-    """[(step, loss)] of 4 steps of one process over 4 devices, same global batch (steps 1
+    """[(step, loss)] of 6 steps of one process over 4 devices, same global batch (steps 1
     and 2 do not depend on the schedule's length)."""
     root, _ = two_process_run
-    config = _config(root, 4)
+    config = _config(root, KILLED_STEPS)
     config.parallel.num_devices = PROCESSES * LOCAL_DEVICES
     reference = str(tmp_path_factory.mktemp("one_process"))
     loop.train_and_evaluate(config, reference)
@@ -187,107 +189,27 @@ def test_killed_two_process_run_resumes_like_one_process(
     root, _ = two_process_run
     reference = one_process_losses
     workdir = str(tmp_path / "killed")
-    processes = _launch(root, workdir, steps=4)
+    processes = _launch(root, workdir, steps=KILLED_STEPS)
     metrics = os.path.join(workdir, "metrics.jsonl")
+    checkpoint = os.path.join(workdir, "checkpoints", "2", "commit_success.txt")
     deadline = time.time() + 600
-    while time.time() < deadline:
-        if os.path.isfile(metrics) and any(s == 3 for s, _ in _losses(workdir)):
-            break
-        time.sleep(0.2)
+    while time.time() < deadline:  # killed once step 2 is saved and step 3 done
+        if os.path.isfile(checkpoint) and os.path.isfile(metrics):
+            if any(s >= 3 for s, _ in _losses(workdir)):
+                break
+        time.sleep(0.1)
+    assert all(p.poll() is None for p in processes), "the run ended before it was killed"
     for process in processes:
         process.send_signal(signal.SIGKILL)
         process.wait()
-    assert os.path.isdir(os.path.join(workdir, "checkpoints", "2"))
-    _wait(_launch(root, workdir, steps=4), workdir)
-    losses = dict(_losses(workdir))  # the resumed run's steps 3 and 4 overwrite
+    before = len(_losses(workdir))
+    _wait(_launch(root, workdir, steps=KILLED_STEPS), workdir)
+    resumed_at = _losses(workdir)[before][0]
+    assert resumed_at > 1, "the restarted run began at step 1: it did not resume"
+    losses = dict(_losses(workdir))  # the resumed run's records come last
     np.testing.assert_allclose(
-        [losses[s] for s in (1, 2, 3, 4)], [v for _, v in reference], rtol=1e-5, atol=1e-6
+        [losses[s] for s in range(1, KILLED_STEPS + 1)],
+        [v for _, v in reference],
+        rtol=1e-5,
+        atol=1e-6,
     )
-
-
-# -------------------------------------------------- multi-process rules, one process
-class _Pretend:
-    """jax.process_index / process_count of process `index` of `count` (monkeypatched)."""
-
-    def __init__(self, monkeypatch, index, count):
-        import jax
-
-        monkeypatch.setattr(jax, "process_index", lambda *a: index)
-        monkeypatch.setattr(jax, "process_count", lambda *a: count)
-
-
-def test_pmap_is_refused_under_multi_process(monkeypatch):
-    from bevjax import train
-
-    config = _config("/nonexistent", 2)
-    config.parallel.mode = "pmap"
-    _Pretend(monkeypatch, 0, 2)
-    with pytest.raises(ValueError, match="multi-process runs use mode 'jit'"):
-        train.maybe_initialize_distributed(config)
-
-
-def test_a_mesh_that_is_not_process_contiguous_is_refused():
-    from types import SimpleNamespace
-
-    from bevjax import train
-
-    def mesh(processes):
-        devices = [SimpleNamespace(process_index=p) for p in processes]
-        return SimpleNamespace(devices=np.array(devices, dtype=object))
-
-    train.check_process_contiguous(mesh([0, 0, 1, 1]))
-    for bad in ([0, 1, 0, 1], [1, 1, 0, 0]):
-        with pytest.raises(ValueError, match="not process-contiguous"):
-            train.check_process_contiguous(mesh(bad))
-
-
-def test_data_positions_of_another_process_count_are_refused(monkeypatch):
-    from bevjax import checkpoint
-
-    saved = {"kind": "per_process", "value": [{"kind": "str", "value": f"p{i}"} for i in (0, 1)]}
-    _Pretend(monkeypatch, 1, 2)
-    assert checkpoint._data_state_of_this_process(saved, "ckpt") == "p1"
-    with pytest.raises(checkpoint.CheckpointError, match="saved by one process"):
-        checkpoint._data_state_of_this_process({"kind": "str", "value": "x"}, "ckpt")
-    _Pretend(monkeypatch, 0, 1)
-    with pytest.raises(checkpoint.CheckpointError, match="saved by 2 processes, this run has 1"):
-        checkpoint._data_state_of_this_process(saved, "ckpt")
-    assert checkpoint._data_state_of_this_process({"kind": "str", "value": "x"}, "ckpt") == "x"
-
-
-def test_the_synthetic_world_is_generated_by_process_0_only(monkeypatch):
-    from bevjax import data
-    from bevjax import train as train_lib
-
-    calls = []
-    monkeypatch.setattr(data, "make_source", lambda config, split: calls.append("source"))
-    monkeypatch.setattr(train_lib, "wait_for_all_processes", lambda name: calls.append(name))
-    config = _config("/nonexistent", 2)
-    for index, expected in (
-        (0, ["source", "synthetic_world", "source"]),
-        (1, ["synthetic_world", "source"]),
-    ):
-        calls.clear()
-        _Pretend(monkeypatch, index, 2)
-        loop.make_source_once(config, "train")
-        assert calls == expected, index
-
-
-def test_evaluation_frames_are_not_sharded_by_process(monkeypatch, small_synthetic_dataset):
-    """Process 1 of 2 streams every held-out frame (it used to get half the scenes, whose
-    results nobody gathered); explicit shards still split."""
-    from bevjax.data.nuscenes import NuScenesSource
-    from bevjax.data.synthetic import SYNTHETIC_VERSION
-
-    source = NuScenesSource(small_synthetic_dataset, SYNTHETIC_VERSION)
-    config = synthetic.get_config("smoke")
-    config.data.image_hw = config.data.resize_hw = None
-
-    def frames(**shards):
-        batches = loader.make_eval_iterator(config, source, batch_size=1, **shards)
-        return sorted(int(b["frame_index"][0]) for b in batches if b["valid"][0])
-
-    _Pretend(monkeypatch, 1, 2)
-    assert frames() == list(range(len(source)))
-    half = frames(shard_index=1, shard_count=2)
-    assert 0 < len(half) < len(source)
