@@ -1,10 +1,15 @@
 """Multi-host training: 2 processes x 2 CPU devices (jax.distributed over 127.0.0.1, gloo
 collectives) train like one process with 4 devices.
 
-The default test runs `experiments.train` at the smoke preset (without its optional heads)
-for 2 steps as 2 processes on a fresh world root (process 0 generates it, process 1
-waits): both finish, process 0 alone logs and evaluates, the checkpoint keeps one data
-position per process. BEVJAX_SLOW=1 adds (about 3 more minutes of CPU):
+The default suite runs the one-process tests of the multi-host rules (the sampler's
+slices, pmap refused, the mesh check, per-process data positions, world generation by
+process 0, unsharded evaluation). BEVJAX_SLOW=1 adds the real runs (about 5 minutes on 2
+cores with a cold compile cache; the first alone takes ~2 min, over the default suite's
+budget):
+- `experiments.train` at the smoke preset (without its optional heads) for 2 steps as 2
+  processes on a fresh world root (process 0 generates it, process 1 waits): both
+  finish, process 0 alone logs and evaluates, the checkpoint keeps one data position
+  per process;
 - the losses against a one-process run of the same global batch over 4 devices: every
   process reads its slice of each global batch and every example draws dropout from its
   own key, so they agree to float32 rounding;
@@ -135,8 +140,9 @@ def one_process_losses(two_process_run, tmp_path_factory):
     return _losses(reference)
 
 
+@pytest.mark.skipif(not SLOW, reason="BEVJAX_SLOW=1: a 2-process run (~2 min cold on 2 cores)")
 def test_two_processes_train_log_once_and_checkpoint_per_process(two_process_run):
-    """The default suite's one multi-host run: both processes finish; process 0 alone
+    """The shortest multi-host run: both processes finish; process 0 alone
     writes metrics (each step once) and the evaluation; the checkpoint holds one data
     position per process."""
     _, workdir = two_process_run
