@@ -11,11 +11,15 @@ serves every parallel mode:
 - `jax.pmap` over the same devices (`config.parallel.mode='pmap'`): the same function
   with `axis_name='data'`, losses and gradients summed by `lax.psum`.
 
-All modes give the same loss and update for the same global batch (tests/test_train.py).
+All modes give the same loss and update for the same global batch (tests/test_train.py),
+dropout and GridMask included: every example draws its randomness from its own key,
+`example_keys(rng, step, global example index)`, so the numbers do not depend on how the
+batch is laid out over devices (tests/test_train_model.py).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
@@ -34,8 +38,8 @@ from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 from bevjax import losses
 
 PyTree = Any
-# forward(variables, clip, rng, *, train) -> outputs with 'cls_logits' [L,B,Q,C] and
-# 'box_code' [L,B,Q,10] of the clip's last frame.
+# forward(variables, clip, keys, *, train) -> outputs with 'cls_logits' [L,B,Q,C] and
+# 'box_code' [L,B,Q,10] of the clip's last frame; keys [B] one PRNG key per clip.
 ForwardFn = Callable[..., Mapping[str, jax.Array]]
 DATA_AXIS = "data"
 # Param labels of `bevjax.model.param_labels`.
@@ -49,26 +53,88 @@ class NonFiniteError(RuntimeError):
 # ---------------------------------------------------------------------------- mesh
 def maybe_initialize_distributed(config: ml_collections.ConfigDict) -> None:
     """`jax.distributed.initialize()` when `config.parallel.distributed` is set or the
-    environment says BEVJAX_DISTRIBUTED=1 (cluster settings come from the environment,
-    e.g. SLURM or the JAX_COORDINATOR_ADDRESS / process id variables)."""
-    wanted = bool(config.parallel.get("distributed", False))
+    environment says BEVJAX_DISTRIBUTED=1, before anything touches a device.
+
+    Its arguments come from config.parallel.coordinator_address / num_processes /
+    process_id where set ('' / -1: JAX reads JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
+    JAX_PROCESS_ID or detects the cluster, e.g. SLURM). CPU processes talk through gloo.
+    Multi-process runs use jit mode: pmap mode is refused (ValueError).
+    """
+    p = config.parallel
+    wanted = bool(p.get("distributed", False))
     wanted |= os.environ.get("BEVJAX_DISTRIBUTED", "0") not in ("", "0", "false", "False")
     if wanted and not jax.distributed.is_initialized():
-        jax.distributed.initialize()
+        kwargs: dict[str, Any] = {}
+        if p.get("coordinator_address", ""):
+            kwargs["coordinator_address"] = str(p.coordinator_address)
+        if int(p.get("num_processes", -1)) >= 0:
+            kwargs["num_processes"] = int(p.num_processes)
+        if int(p.get("process_id", -1)) >= 0:
+            kwargs["process_id"] = int(p.process_id)
+        # Cross-process collectives of CPU devices (tests, CPU clusters); GPUs use NCCL.
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(**kwargs)
+    if jax.process_count() > 1 and p.mode != "jit":
+        raise ValueError(
+            f"config.parallel.mode={p.mode!r} with {jax.process_count()} processes: "
+            "multi-process runs use mode 'jit' (a global mesh; pmap spans one process only)"
+        )
+
+
+_barriers = {"count": 0}
+
+
+def wait_for_all_processes(name: str, timeout_s: float = 3600.0) -> None:
+    """Block until every process reaches this point (no-op with one process).
+
+    A barrier of the coordination service, not a device collective: gloo aborts a
+    collective whose peer arrives more than ~30 s late, so phases whose length differs
+    between processes (compilation, process 0's evaluation and dataset generation) end
+    here before the next collective.
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the coordination client (orbax uses it too)
+
+    _barriers["count"] += 1
+    key = f"bevjax_{name}_{_barriers['count']}"
+    distributed.global_state.client.wait_at_barrier(key, int(timeout_s * 1000))
 
 
 def make_mesh(config: ml_collections.ConfigDict) -> Mesh:
-    """A 1-D mesh with axis 'data' over `config.parallel.num_devices` devices (0: all)."""
+    """A 1-D mesh with axis 'data' over `config.parallel.num_devices` devices (0: all).
+
+    Under multi-process the mesh spans every device of every process, process by process
+    (process p holds mesh positions [p d, (p + 1) d)), so that process p's batch rows are
+    rows [p B, (p + 1) B) of the global batch, as `shard_batch` and the loader assume.
+    """
     num = int(config.parallel.get("num_devices", 0)) or jax.device_count()
     if num > jax.device_count():
         raise ValueError(
             f"config.parallel.num_devices={num} but only {jax.device_count()} devices exist"
         )
+    if jax.process_count() > 1 and num != jax.device_count():
+        raise ValueError(
+            f"config.parallel.num_devices={num}: a run of {jax.process_count()} processes "
+            f"uses all {jax.device_count()} devices (set 0)"
+        )
+    devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))[:num]
     # Auto axes (the pjit model): shardings are placed on inputs and outputs and XLA
     # propagates them, so model code needs no sharding annotations.
-    return jax.make_mesh(
-        (num,), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=jax.devices()[:num]
-    )
+    mesh = jax.make_mesh((num,), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=devices)
+    check_process_contiguous(mesh)
+    return mesh
+
+
+def check_process_contiguous(mesh: Mesh) -> None:
+    """Each process's devices form one block of the mesh, blocks in process order."""
+    processes = [d.process_index for d in mesh.devices.flat]
+    blocks = [p for i, p in enumerate(processes) if i == 0 or p != processes[i - 1]]
+    if blocks != sorted(set(processes)):
+        raise ValueError(
+            f"mesh devices are not process-contiguous (process of each mesh position: "
+            f"{processes}); every process must hold one block of the 'data' axis, in order"
+        )
 
 
 def replicated_sharding(mesh: Mesh) -> NamedSharding:
@@ -133,7 +199,7 @@ class TrainState:
     params: the model parameters (float32), frozen ones included.
     model_state: other model variables ({'batch_stats': ...}), never updated.
     opt_state: the optax state.
-    rng: [2] uint32 raw PRNG key; step s uses fold_in(rng, s).
+    rng: [2] uint32 raw PRNG key; step s, example i (global) uses `example_keys`.
     nonfinite_total: [] int32 updates skipped for non-finite loss / gradients.
     nonfinite_in_a_row: [] int32 the current streak of skipped updates.
     """
@@ -249,16 +315,81 @@ def make_optimizer(
 
 
 # ------------------------------------------------------------------------------ model
+# Model outputs whose leading axis is the decoder layer (B second); all others lead with B.
+_LAYER_MAJOR_OUTPUTS = ("cls_logits", "box_code", "seg_logits")
+
+
+def example_keys(rng: jax.Array, step: jax.Array, indices: jax.Array) -> jax.Array:
+    """keys [n]: fold_in(fold_in(rng, step), i) for the global example indices [n].
+
+    The key of an example depends on the step and its place in the global batch only, not
+    on the device or process that holds it: one device, jit over a mesh and pmap draw the
+    same dropout masks and GridMasks for the same global batch.
+    """
+    step_key = jax.random.fold_in(rng, step)
+    return jax.vmap(lambda i: jax.random.fold_in(step_key, i))(indices)
+
+
+@contextlib.contextmanager
+def _deformable_chunks_per_example(batch: int):
+    """Divide the deformable op's gather budget by `batch` while a forward is vmapped over
+    the batch: the op sizes its chunks for one example there, and vmap makes every chunk
+    `batch` times larger (on CPU, cache-sized chunks are the fast ones)."""
+    from bevjax.ops import deformable
+
+    saved = deformable.CHUNK_ELEMENTS
+    budget = saved
+    if budget is None:
+        budget = deformable._CHUNK_ELEMENTS_BY_BACKEND.get(
+            jax.default_backend(), deformable._CHUNK_ELEMENTS_ACCELERATOR
+        )
+    deformable.CHUNK_ELEMENTS = max(1, budget // max(1, batch))
+    try:
+        yield
+    finally:
+        deformable.CHUNK_ELEMENTS = saved
+
+
 def model_forward(config: ml_collections.ConfigDict) -> ForwardFn:
     """The BEVFormer clip forward of `bevjax.model`: each clip starts from a reset state,
-    history frames run forward-only inside `encode_clip`, the last frame is trained."""
+    history frames run forward-only inside `encode_clip`, the last frame is trained.
+
+    forward(variables, clip [B, T, ...], keys [B] or None, *, train): when training draws
+    randomness (dropout, GridMask) the forward is vmapped over the clips, each with its
+    own key, so an example's masks do not depend on its batch neighbours or device;
+    otherwise the batch runs as one (keys unused).
+    """
     from bevjax import model  # model -> losses -> train: imported here, used at trace time
 
-    def forward(variables, clip, rng, *, train=True):
-        batch = clip["images"].shape[0]
-        state = model.init_state(config, batch)
+    m = config.model
+
+    def batched(variables, clip, rng, train):
+        state = model.init_state(config, clip["images"].shape[0])
         outputs, _ = model.encode_clip(variables, clip, state, config=config, train=train, rng=rng)
         return outputs
+
+    def forward(variables, clip, keys, *, train=True):
+        random = train and (m.dropout > 0 or m.grid_mask_prob > 0)
+        if not random or keys is None:  # keys None with randomness on: frame_step says so
+            return batched(variables, clip, None, train)
+        frames = {k: clip[k] for k in model.FRAME_KEYS}
+        batch = frames["images"].shape[0]
+        if keys.shape != (batch,):
+            raise ValueError(f"forward: keys {keys.shape}, expected one per clip ({batch},)")
+
+        def one_clip(example, key):
+            outputs = batched(variables, jax.tree.map(lambda x: x[None], example), key, train)
+            axes = {k: 1 if k in _LAYER_MAJOR_OUTPUTS else 0 for k in outputs}
+            return {
+                k: jax.tree.map(functools.partial(jnp.squeeze, axis=axes[k]), v)
+                for k, v in outputs.items()
+            }
+
+        with _deformable_chunks_per_example(batch):
+            outputs = jax.vmap(one_clip)(frames, keys)
+        return {
+            k: jnp.moveaxis(v, 0, 1) if k in _LAYER_MAJOR_OUTPUTS else v for k, v in outputs.items()
+        }
 
     return forward
 
@@ -377,12 +508,14 @@ def train_step(
     A non-finite loss or gradient skips the update (parameters and optimiser state kept)
     and is counted; `step` always advances.
     """
-    rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
-    if axis_name is not None:  # independent dropout per device
-        rng = jax.random.fold_in(rng, lax.axis_index(axis_name))
+    local_batch = batch["images"].shape[0]
+    first = 0 if axis_name is None else lax.axis_index(axis_name) * local_batch
+    keys = example_keys(
+        jax.random.wrap_key_data(state.rng), state.step, first + jnp.arange(local_batch)
+    )
 
     def loss_fn(params):
-        outputs = forward({"params": params, **state.model_state}, batch, rng, train=True)
+        outputs = forward({"params": params, **state.model_state}, batch, keys, train=True)
         return clip_loss(outputs, batch, config, axis_name=axis_name, mesh=mesh)
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -444,13 +577,36 @@ def make_train_step(
 
 def place_state(state: TrainState, mesh: Mesh, mode: str) -> TrainState:
     """A host or single-device state laid out for `mode`: replicated over the mesh (jit)
-    or stacked once per local device (pmap)."""
+    or stacked once per local device (pmap). Under multi-process every process passes the
+    same values (the same seed, or the same restored checkpoint)."""
     if mode == "jit":
-        return jax.device_put(state, replicated_sharding(mesh))
+        replicated = replicated_sharding(mesh)
+        if jax.process_count() == 1:
+            return jax.device_put(state, replicated)
+
+        def place(x):
+            if isinstance(x, jax.Array) and x.sharding == replicated:
+                return x
+            return jax.make_array_from_process_local_data(replicated, np.asarray(local_copy(x)))
+
+        return jax.tree.map(place, state)
     num_local = len(_local_mesh_devices(mesh))
     return jax.tree.map(
         lambda x: np.broadcast_to(np.asarray(x)[None], (num_local,) + x.shape), state
     )
+
+
+def local_copy(tree: PyTree) -> PyTree:
+    """Replicated global arrays -> this process's copy (its first addressable shard), so
+    that one process alone can read them (process 0's evaluation, logged metrics);
+    other leaves unchanged."""
+
+    def local(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return x.addressable_data(0)
+        return x
+
+    return jax.tree.map(local, tree)
 
 
 def unreplicate(tree: PyTree, mode: str) -> PyTree:

@@ -303,6 +303,9 @@ def test_a_random_resnet_is_refused_before_any_data_work(tmp_path):
         loop.train_and_evaluate(config, str(tmp_path / "run"))
     config.train.allow_random_backbone = True
     loop.check_backbone_init(config, None)  # allowed (with a warning)
+    config.model.backbone, config.train.allow_random_backbone = "vovnet99", False
+    with pytest.raises(ValueError, match="V2-99"):
+        loop.check_backbone_init(config, None)
 
 
 def test_init_from_starts_from_the_given_variables(data_root, uninterrupted, tmp_path):
