@@ -147,11 +147,13 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
 def _data_config(preset: str) -> ml_collections.ConfigDict:
     """Sources, image sizes, augmentation, clips, GT padding, workers (bevjax/data)."""
     d = ml_collections.ConfigDict()
-    d.source = "synthetic"  # 'synthetic' | 'nuscenes' | 'mcap'
+    d.source = "synthetic"  # 'synthetic' | 'nuscenes' | 'mcap' | 'waymo'
     d.root = ""  # dataset directory; for 'synthetic' generated there when missing
     d.version = "v1.0-trainval"  # nuScenes table version ('nuscenes' source)
     d.bev_frame = "lidar"  # 'lidar' (reference frame, nuScenes LIDAR_TOP) or 'ego'
-    d.allow_truncated = False  # MCAP: keep the intact frames before a truncation
+    # MCAP: skip a damaged or truncated chunk (CRC or framing error) with a warning and keep
+    # the intact frames around it, instead of stopping at the first damage
+    d.allow_truncated = False
     # nuScenes expansions ('nuscenes' source). The map (maps/expansion/<location>.json,
     # v1.3) under map_root ('' = root) gives gt_seg when model.seg_head is on; the CAN bus
     # (<scene>_pose.json) under can_bus_root ('' = <root>/can_bus) fills can_bus[7:16].
