@@ -184,8 +184,8 @@ def _encoder(name):
 @pytest.mark.parametrize("name", ["lss", "vpn"])
 def test_encoder_shapes_and_batch_independence(name, rng):
     """bev [B, H*W, C]; changing one example (its features and its rig) changes only its
-    own BEV, swapping the examples swaps the BEVs (one compiled forward for all three;
-    the gradients are checked through the whole model below)."""
+    own BEV, swapping the examples swaps the BEVs (one compiled forward for all three),
+    and every encoder parameter gets a gradient."""
     module = _encoder(name)
     rig = nuscenes_like_rig(64 / 1600)["ego2img"]
     turned = rig.copy()
@@ -209,6 +209,16 @@ def test_encoder_shapes_and_batch_independence(name, rng):
     assert float(jnp.abs(changed[1] - bev[1]).max()) > 1e-3
     swapped, _ = forward(features[::-1], lidar2img[::-1])
     np.testing.assert_allclose(np.asarray(swapped), np.asarray(bev)[::-1], rtol=1e-5, atol=1e-5)
+    # Gradient flow at the encoder: every parameter of it moves the BEV.
+    target = jnp.asarray(rng.normal(size=bev.shape), jnp.float32)
+
+    def loss(p):
+        out, _ = module.apply({"params": p}, [features], lidar2img, *ignored)
+        return jnp.sum(out * target)
+
+    grads = jax.jit(jax.grad(loss))(params)
+    for path, g in jax.tree_util.tree_leaves_with_path(grads):
+        assert float(jnp.abs(g).max()) > 0, jax.tree_util.keystr(path)
 
 
 def test_encoders_take_their_fields_from_the_model_by_name():
@@ -237,7 +247,10 @@ def test_config_validates_the_encoder():
         config_lib.validate(config(encoder="lss", temporal=False, lss_extra_convs=-1))
 
 
-@pytest.mark.parametrize("name", ["lss", "vpn"])
+# The whole model once, with Lift-Splat (the encoder with geometry); VPN goes through the
+# same branch of BEVFormer.setup, and its gradients are checked at the encoder above
+# (each whole-model compile costs ~40 s of the suite).
+@pytest.mark.parametrize("name", ["lss"])
 def test_one_train_step_of_the_model_with_each_encoder(name, rng):
     """The same detection head, losses and train step behind the encoder: a finite loss,
     a gradient on every parameter of the encoder (the optimiser chain's first link keeps
