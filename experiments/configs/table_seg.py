@@ -13,8 +13,9 @@ Segmentation only: the map head trains alone, the detection head is still built 
 model always has one) but its losses (and the auxiliary heatmap head's) weigh 0, so no
 detection gradient reaches the shared BEV; its detection metrics are of an untrained
 head (the paper reports none). The segmentation rows need BEV masks (`gt_seg`), which
-the synthetic world has; on nuScenes they need map rasters, which bevjax does not read
-yet (training stops with an error saying so). The IoU columns are in each row's
+the synthetic world has; on nuScenes they come from the map expansion
+(`bevjax.data.nuscenes_map`, `data.map_root`, default `data.root`; a missing map is an
+error naming the file). The IoU columns are in each row's
 evaluation and WORKDIR/table.json (IoU_car, IoU_vehicles, IoU_road, IoU_lane).
 Options after a comma: see `bevjax.config.table_row_config` (`synthetic`, `smoke`, ...).
 """
