@@ -46,6 +46,7 @@ order, the data-section CRC written; a copied input keeps its metadata and attac
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import glob
 import io
 import logging
@@ -564,9 +565,11 @@ class _FileScan:
     `damage` lists what `allow_truncated` skipped (see `_DataSection`).
     """
 
-    def __init__(self, path: str, allow_truncated: bool, cameras: Sequence[str]):
+    def __init__(self, path: str, allow_truncated: bool, cameras: Sequence[str] | None):
         self.path = path
-        self.images: dict[str, list[tuple[int, int, tuple[int, int]]]] = {c: [] for c in cameras}
+        self.images: dict[str, list[tuple[int, int, tuple[int, int]]]] = {
+            c: [] for c in cameras or ()
+        }
         self.calibration: dict[str, tuple[int, CameraCalibration]] = {}
         self.static_tf: dict[str, np.ndarray] = {}
         self.ego_times: list[int] = []
@@ -574,12 +577,15 @@ class _FileScan:
         self.ego_quaternions: list[np.ndarray] = []  # [4] w, x, y, z
         self.annotations: dict[int, list] = {}
         self.expected_keyframes: int | None = None
-        cameras = set(cameras)
+        self.named_cameras: tuple[str, ...] = ()  # the 'bevjax' record's, in order
+        cameras = None if cameras is None else set(cameras)
         with open(path, "rb") as f:
             section = _DataSection(f, path, allow_truncated)
             for position, record in section:
                 if isinstance(record, Metadata) and record.name == "bevjax":
                     self.expected_keyframes = _keyframe_count(record)
+                    named = record.metadata.get("cameras", "")
+                    self.named_cameras = tuple(c.upper() for c in named.split(",") if c)
                 elif isinstance(record, Message):
                     channel = section.channels[record.channel_id]
                     schema = section.schemas.get(channel.schema_id)
@@ -594,7 +600,7 @@ class _FileScan:
                 "skipped record"
             )
 
-    def _message(self, topic: str, schema, record, position, cameras: set[str]) -> None:
+    def _message(self, topic: str, schema, record, position, cameras: set[str] | None) -> None:
         path, log_time = self.path, record.log_time
 
         def parse(cls):
@@ -620,15 +626,15 @@ class _FileScan:
             return msg
 
         m = IMAGE_TOPIC.match(topic)
-        if m and _camera_name(m.group(1)) in cameras:
+        if m and (cameras is None or _camera_name(m.group(1)) in cameras):
             msg = parse(CompressedImage)
             if msg.format.lower() not in ("jpeg", "jpg", "png"):
                 raise McapFormatError(path, topic, log_time, f"unknown image format {msg.format!r}")
             stamp = _stamp_ns(msg.timestamp) if msg.HasField("timestamp") else log_time
-            self.images[_camera_name(m.group(1))].append((log_time, stamp, position))
+            self.images.setdefault(_camera_name(m.group(1)), []).append((log_time, stamp, position))
             return
         m = INFO_TOPIC.match(topic)
-        if m and _camera_name(m.group(1)) in cameras:
+        if m and (cameras is None or _camera_name(m.group(1)) in cameras):
             self.calibration.setdefault(
                 _camera_name(m.group(1)), (log_time, parse(CameraCalibration))
             )
@@ -658,7 +664,11 @@ class McapSource:
         LIDAR_TOP on /tf).
       allow_truncated: skip the damaged parts of a file, keeping every keyframe that
         does not depend on them (see the module docstring).
-      cameras: camera names (upper case) in the order of the frame's camera axis.
+      cameras: camera names (upper case) in the order of the frame's camera axis; None:
+        those the first file's 'bevjax' metadata record names (files bevjax writes, e.g.
+        the five Waymo cameras of `to_mcap`), else the six nuScenes cameras. Cameras of
+        different image sizes are zero-padded at the bottom / right to the largest (which
+        moves no pixel, so lidar2img holds), as `WaymoSource` does.
       can_bus_layout: 'relative' (bevjax) or 'reference' (the official absolute pose;
         see the module docstring).
     """
@@ -668,7 +678,7 @@ class McapSource:
         paths: str | Sequence[str],
         bev_frame: str = "ego",
         allow_truncated: bool = False,
-        cameras: Sequence[str] = CAMERA_NAMES,
+        cameras: Sequence[str] | None = None,
         can_bus_layout: str = "relative",
     ):
         if bev_frame not in ("ego", "lidar"):
@@ -683,7 +693,7 @@ class McapSource:
         if not paths:
             raise DataFormatError("McapSource: no MCAP files given (or none in the directory)")
         self.paths = [str(p) for p in paths]
-        self.cameras = tuple(cameras)
+        self.cameras: tuple[str, ...] | None = None if cameras is None else tuple(cameras)
         self.bev_frame = bev_frame
         self.frames_lost = 0
         self.truncation_errors: dict[str, str] = {}
@@ -718,6 +728,10 @@ class McapSource:
         rectification maps of its distorted cameras (`_rectify`).
         """
         scan = _FileScan(path, allow_truncated, self.cameras)
+        if self.cameras is None:
+            self.cameras = scan.named_cameras or CAMERA_NAMES
+        for cam in self.cameras:
+            scan.images.setdefault(cam, [])
         groups = self._keyframe_groups(scan)
         if not groups:
             return []
@@ -725,7 +739,7 @@ class McapSource:
         ego = _EgoTrajectory(scan)
         intrinsics = self._intrinsics(scene_id, scan)
         lidar2ego = scan.static_tf.get(LIDAR_NAME, np.eye(4))
-        boxes_at, tracks = _boxes_and_tracks(scan)
+        boxes_at, tracks, tokens_at = _boxes_and_tracks(scan)
         instance_ids = {name: i for i, name in enumerate(tracks)}
         image_hw = [
             (scan.calibration[c][1].height, scan.calibration[c][1].width) for c in self.cameras
@@ -741,7 +755,7 @@ class McapSource:
             gt = _ground_truth(
                 boxes, _box_velocities(boxes, tracks, t_key, scan.gaps), bev2global, instance_ids
             )
-            token = next((b["sample_token"] for b in boxes if b["sample_token"]), None)
+            token = tokens_at.get(t_key)
             frames.append(
                 {
                     "lidar2img": lidar2img.astype(np.float32),
@@ -861,7 +875,11 @@ class McapSource:
                 image = cv2.remap(image, remap[..., 0], remap[..., 1], cv2.INTER_LINEAR)
             images.append(image)
         frame = {k: v for k, v in meta.items() if not k.startswith("_")}
-        frame["images"] = np.stack(images)
+        height, width = max(i.shape[0] for i in images), max(i.shape[1] for i in images)
+        stacked = np.zeros((len(images), height, width, 3), np.uint8)
+        for c, image in enumerate(images):  # bottom / right zero padding moves no pixel
+            stacked[c, : image.shape[0], : image.shape[1]] = image
+        frame["images"] = stacked
         return frame
 
 
@@ -915,21 +933,30 @@ class _EgoTrajectory:
 
 def _boxes_and_tracks(
     scan: _FileScan,
-) -> tuple[dict[int, list[dict]], dict[str, list[tuple[int, np.ndarray]]]]:
-    """Boxes (`_entity_boxes`) by annotation log time, and each instance's track: (log
+) -> tuple[dict[int, list[dict]], dict[str, list[tuple[int, np.ndarray]]], dict[int, str]]:
+    """Boxes (`_entity_boxes`) by annotation log time, each instance's track: (log
     time, global translation `[3]`) at the annotation times that have it, in time order
-    (every annotation counts, as in the nuScenes tables, with or without its images)."""
+    (every annotation counts, as in the nuScenes tables, with or without its images),
+    and the sample token by log time (the first entity's that names one, whatever its
+    category)."""
     boxes_at: dict[int, list[dict]] = {}
     tracks: dict[str, list[tuple[int, np.ndarray]]] = {}
+    tokens_at: dict[int, str] = {}
     for t in sorted(scan.annotations):
         boxes = []
         for update in scan.annotations[t]:
             for entity in update.entities:
-                boxes.extend(_entity_boxes(entity))
+                try:
+                    boxes.extend(_entity_boxes(entity))
+                except ValueError as e:
+                    raise McapFormatError(scan.path, ANNOTATION_TOPIC, t, str(e)) from None
+                token = next((kv.value for kv in entity.metadata if kv.key == "sample_token"), "")
+                if token:
+                    tokens_at.setdefault(t, token)
         boxes_at[t] = boxes
         for b in boxes:
             tracks.setdefault(b["instance"], []).append((t, b["translation"]))
-    return boxes_at, tracks
+    return boxes_at, tracks, tokens_at
 
 
 def _box_velocities(
@@ -939,7 +966,8 @@ def _box_velocities(
     gaps: Sequence[tuple[float, float]] = (),
 ) -> np.ndarray:
     """Devkit velocities `[M, 3]` (global; NaN where unknown) of the keyframe's boxes, from
-    each instance's neighbouring annotations on its track.
+    each instance's neighbouring annotations on its track; a box whose entity gives its
+    velocity (metadata 'velocity', e.g. Waymo's measured speed) keeps that.
 
     Unknown too where a neighbour may be in one of `gaps` (log times around what was
     skipped as damaged): one between the box and the neighbour on its track, or within
@@ -952,6 +980,9 @@ def _box_velocities(
 
     velocity = np.zeros((len(boxes), 3))
     for k, b in enumerate(boxes):
+        if b["velocity"] is not None:
+            velocity[k] = b["velocity"]
+            continue
         track = tracks[b["instance"]]
         j = next(i for i, (t, _) in enumerate(track) if t == t_key)
         first = track[j - 1] if j > 0 else track[j]
@@ -1105,6 +1136,17 @@ def _entity_boxes(entity: SceneEntity) -> list[dict]:
     if name not in CLASS_NAMES:
         return []
     attr = meta.get("attribute", "")
+    velocity = None
+    if meta.get("velocity"):
+        try:
+            velocity = np.array([float(v) for v in meta["velocity"].split(",")], np.float64)
+        except ValueError:
+            velocity = np.zeros(0)
+        if velocity.shape != (3,):
+            raise ValueError(
+                f"annotation {entity.id!r} has velocity {meta['velocity']!r}, expected three "
+                "comma-separated numbers (vx, vy, vz global)"
+            )
     out = []
     for cube in entity.cubes:
         p, s = cube.pose.position, cube.size
@@ -1120,6 +1162,7 @@ def _entity_boxes(entity: SceneEntity) -> list[dict]:
                 "num_pts": int(meta.get("num_lidar_pts", "0") or 0)
                 + int(meta.get("num_radar_pts", "0") or 0),
                 "sample_token": meta.get("sample_token", ""),
+                "velocity": velocity,
             }
         )
     return out
@@ -1177,6 +1220,10 @@ class _RawWriter:
         self.writer.finish()
         self._file.close()
 
+    def abort(self) -> None:
+        """Close the file unfinished (an error stopped the writing; the caller removes it)."""
+        self._file.close()
+
 
 def _pose_msg(T: np.ndarray) -> Pose:
     t = T[:3, 3]
@@ -1194,27 +1241,72 @@ def _frame_transform(parent: str, child: str, T: np.ndarray, stamp_ns: int) -> F
     )
 
 
-def _annotation_entity(scene, rendered, m: int, t_key: int, sample_token: str) -> SceneEntity:
-    """The SceneEntity of box `m` of a rendered keyframe: a cube in frame 'map' (size x =
-    length) with id = the instance token and the nuScenes fields as metadata."""
-    name = CLASS_NAMES[int(rendered.label[m])]
-    attr = int(rendered.attribute[m])
-    R = poses.quat_to_matrix(poses.yaw_to_quat(float(rendered.yaw[m])))
-    T = poses.make_transform(R, rendered.translation[m])
-    wlh = rendered.size_wlh[m]
-    rgba = CLASS_RGBA[name]
+@dataclasses.dataclass(frozen=True)
+class McapCamera:
+    """One camera of a log: `name` (upper case, e.g. 'CAM_FRONT'), pinhole `K [3, 3]`,
+    `image_hw` (H, W) of its images, `cam2ego [4, 4]` (optical frame: x right, y down,
+    z forward -> base_link), and the distortion of its images (`distortion_model` with
+    coefficients `D` in OpenCV order; `McapSource` rectifies them to K)."""
+
+    name: str
+    K: np.ndarray
+    image_hw: tuple[int, int]
+    cam2ego: np.ndarray
+    distortion_model: str = "pinhole"
+    D: tuple[float, ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class McapBox:
+    """One annotated box of a keyframe, in the world ('map') frame.
+
+    `translation [3]` (centre), `rotation [3, 3]` (box -> map; the length axis is the
+    box's x), `size_wlh [3]`; `category` a nuScenes category name (`McapSource` keeps
+    those that map to a detection class); `velocity [3]` (global, m/s; NaN: unknown) when
+    the source measures it, else None (the reader then takes the devkit's centre
+    difference over the instance's neighbouring annotations); `extra` more metadata
+    shown in a viewer (not read back)."""
+
+    instance: str
+    category: str
+    translation: np.ndarray
+    rotation: np.ndarray
+    size_wlh: np.ndarray
+    attribute: str = ""
+    visibility: int = 0
+    num_lidar_pts: int = 0
+    num_radar_pts: int = 0
+    velocity: np.ndarray | None = None
+    extra: tuple[tuple[str, str], ...] = ()
+
+
+_OTHER_RGBA = (0.6, 0.6, 0.6, 0.5)  # boxes of no detection class
+
+
+def _annotation_entity(box: McapBox, t_key: int, sample_token: str) -> SceneEntity:
+    """The SceneEntity of one box: a cube in frame 'map' (size x = length) with id = the
+    instance and the nuScenes fields as metadata (what `_entity_boxes` reads back)."""
+    T = poses.make_transform(box.rotation, box.translation)
+    wlh = box.size_wlh
+    rgba = CLASS_RGBA.get(CATEGORY_TO_DETECTION.get(box.category, ""), _OTHER_RGBA)
+    metadata = [
+        KeyValuePair(key="category", value=box.category),
+        KeyValuePair(key="attribute", value=box.attribute),
+        KeyValuePair(key="visibility", value=str(int(box.visibility))),
+        KeyValuePair(key="num_lidar_pts", value=str(int(box.num_lidar_pts))),
+        KeyValuePair(key="num_radar_pts", value=str(int(box.num_radar_pts))),
+        KeyValuePair(key="sample_token", value=sample_token),
+    ]
+    if box.velocity is not None:
+        # repr keeps every bit of a float64 (and writes NaN as 'nan', which float() reads).
+        value = ",".join(repr(float(v)) for v in box.velocity)
+        metadata.append(KeyValuePair(key="velocity", value=value))
+    metadata.extend(KeyValuePair(key=k, value=v) for k, v in box.extra)
     return SceneEntity(
         timestamp=_to_stamp(t_key),
         frame_id="map",
-        id=_token(scene.seed, scene.name, "instance", int(rendered.instance[m])),
-        metadata=[
-            KeyValuePair(key="category", value=DETECTION_TO_CATEGORY[name]),
-            KeyValuePair(key="attribute", value=ATTRIBUTE_NAMES[attr] if attr >= 0 else ""),
-            KeyValuePair(key="visibility", value=str(int(rendered.visibility[m]))),
-            KeyValuePair(key="num_lidar_pts", value=str(int(rendered.num_lidar_pts[m]))),
-            KeyValuePair(key="num_radar_pts", value=str(int(rendered.num_radar_pts[m]))),
-            KeyValuePair(key="sample_token", value=sample_token),
-        ],
+        id=box.instance,
+        metadata=metadata,
         cubes=[
             CubePrimitive(
                 pose=_pose_msg(T),
@@ -1225,13 +1317,127 @@ def _annotation_entity(scene, rendered, m: int, t_key: int, sample_token: str) -
     )
 
 
-class SceneMcapWriter:
-    """Writes one synthetic scene as an MCAP file in the SPEC 7 layout (zstd chunks).
+class KeyframeMcapWriter:
+    """Writes one scene (log) as an MCAP file in the layout `McapSource` reads (zstd
+    chunks): the one writer of that layout, for the synthetic world (`SceneMcapWriter`)
+    and the dataset converters (`bevjax.data.to_mcap`).
 
-    Messages go in log-time order (the ego poses at the camera times are interleaved
-    with the keyframe's other messages); the static base_link transforms come first, at
-    the first message's log time.
+    Per keyframe (`write_keyframe`): map -> base_link at the keyframe time and at each
+    camera's own time, each camera's CameraCalibration and CompressedImage (at the
+    keyframe's log time, stamped with the camera's time), and a SceneUpdate of its boxes
+    on /markers/annotations. Messages go in log-time order; the static base_link ->
+    camera / sensor transforms come first, at the first message's log time. The
+    'bevjax' metadata record gives the scene name, the keyframe count (the reader counts
+    lost keyframes against it) and the camera names (the reader's default cameras).
+
+    Args:
+      path: the output file.
+      cameras: the cameras, in the order of every keyframe's images.
+      sensors: other base_link -> frame transforms `[4, 4]` to publish (e.g. LIDAR_TOP).
+      scene: the scene's name; num_keyframes: how many keyframes will be written.
+      lower_case: lower-case topics and frame ids (as newer converter files).
     """
+
+    def __init__(
+        self,
+        path: str,
+        cameras: Sequence[McapCamera],
+        sensors: dict[str, np.ndarray] | None = None,
+        *,
+        scene: str,
+        num_keyframes: int,
+        lower_case: bool = False,
+        chunk_size: int = 256 * 1024,
+    ):
+        self.cameras = tuple(cameras)
+        self.sensors = dict(sensors or {})
+        self.raw = _RawWriter(path, chunk_size)
+        self.case = str.lower if lower_case else (lambda s: s)
+        self.raw.writer.add_metadata(
+            "bevjax",
+            {
+                "scene": scene,
+                "keyframes": str(num_keyframes),
+                "cameras": ",".join(c.name for c in self.cameras),
+            },
+        )
+        self._static_written = False
+
+    def _write_static(self, t_ns: int) -> None:
+        """The base_link -> camera / sensor calibration transforms, at `t_ns`."""
+        case = self.case
+        frames = [(c.name, c.cam2ego) for c in self.cameras] + list(self.sensors.items())
+        for name, T in frames:
+            self.raw.write(TF_TOPIC, _frame_transform("base_link", case(name), T, t_ns), t_ns)
+        self._static_written = True
+
+    def write_keyframe(
+        self,
+        time_ns: int,
+        ego2global: np.ndarray,
+        camera_times_ns: Sequence[int],
+        camera_ego2global: np.ndarray,
+        jpegs: Sequence[bytes],
+        boxes: Sequence[McapBox],
+        sample_token: str,
+    ) -> None:
+        """One keyframe: its time, ego pose `[4, 4]` then, each camera's time, ego pose
+        (`camera_ego2global [N, 4, 4]`) and JPEG bytes (written as given), its boxes."""
+        case = self.case
+        t_key = int(time_ns)
+        if not len(camera_times_ns) == len(camera_ego2global) == len(jpegs) == len(self.cameras):
+            raise ValueError(
+                f"write_keyframe: {len(self.cameras)} cameras, got {len(camera_times_ns)} "
+                f"times, {len(camera_ego2global)} poses and {len(jpegs)} images"
+            )
+        messages = [(t_key, TF_TOPIC, _frame_transform("map", "base_link", ego2global, t_key))]
+        for c, cam in enumerate(self.cameras):
+            t_cam = int(camera_times_ns[c])
+            pose = _frame_transform("map", "base_link", camera_ego2global[c], t_cam)
+            messages.append((t_cam, TF_TOPIC, pose))
+            h, w = cam.image_hw
+            P = np.concatenate([cam.K, np.zeros((3, 1))], axis=1)
+            info = CameraCalibration(
+                timestamp=_to_stamp(t_cam),
+                frame_id=case(cam.name),
+                width=w,
+                height=h,
+                distortion_model=cam.distortion_model,
+                D=list(cam.D),
+                K=np.asarray(cam.K).ravel().tolist(),
+                R=np.eye(3).ravel().tolist(),
+                P=P.ravel().tolist(),
+            )
+            messages.append((t_key, f"/{case(cam.name)}/camera_info", info))
+            image = CompressedImage(
+                timestamp=_to_stamp(t_cam), frame_id=case(cam.name), data=jpegs[c], format="jpeg"
+            )
+            messages.append((t_key, f"/{case(cam.name)}/image_rect_compressed", image))
+        update = SceneUpdate()
+        for box in boxes:
+            update.entities.append(_annotation_entity(box, t_key, sample_token))
+        messages.append((t_key, ANNOTATION_TOPIC, update))
+        messages.sort(key=lambda m: m[0])  # stable: same-time messages keep their order
+        if not self._static_written:
+            self._write_static(messages[0][0])
+        for log_time, topic, message in messages:
+            self.raw.write(topic, message, log_time)
+
+    def close(self, static_time_ns: int = 0) -> None:
+        """Finish the file (the static transforms at `static_time_ns` if no keyframe was
+        written)."""
+        if not self._static_written:
+            self._write_static(static_time_ns)
+        self.raw.close()
+
+    def abort(self) -> None:
+        """Close the file unfinished (an error stopped the writing)."""
+        self.raw.abort()
+
+
+class SceneMcapWriter(KeyframeMcapWriter):
+    """Writes one synthetic scene (`synthetic.make_scene`) through `KeyframeMcapWriter`:
+    the rig's six cameras, LIDAR_TOP, and each rendered keyframe (`write_sample`)."""
 
     def __init__(
         self,
@@ -1242,73 +1448,60 @@ class SceneMcapWriter:
         chunk_size: int = 256 * 1024,
     ):
         self.scene = scene
-        self.raw = _RawWriter(path, chunk_size)
-        self.case = str.lower if lower_case else (lambda s: s)
-        self.raw.writer.add_metadata("bevjax", {"scene": scene.name, "keyframes": str(num_samples)})
-        self._static_written = False
-
-    def _write_static(self, t_ns: int) -> None:
-        """The base_link -> camera / LiDAR calibration transforms, at `t_ns`."""
-        rig, case = self.scene.rig, self.case
-        for c, cam in enumerate(CAMERA_NAMES):
-            self.raw.write(
-                TF_TOPIC, _frame_transform("base_link", case(cam), rig["cam2ego"][c], t_ns), t_ns
+        rig = scene.rig
+        h, w = rig["image_hw"]
+        cameras = [
+            McapCamera(
+                name=cam,
+                K=rig["K"][c],
+                image_hw=(h, w),
+                cam2ego=rig["cam2ego"][c],
+                distortion_model=rig.get("model", "pinhole"),
+                D=tuple(rig.get("D", ())),
             )
-        self.raw.write(
-            TF_TOPIC,
-            _frame_transform("base_link", case(LIDAR_NAME), self.scene.lidar2ego, t_ns),
-            t_ns,
+            for c, cam in enumerate(CAMERA_NAMES)
+        ]
+        super().__init__(
+            path,
+            cameras,
+            {LIDAR_NAME: scene.lidar2ego},
+            scene=scene.name,
+            num_keyframes=num_samples,
+            lower_case=lower_case,
+            chunk_size=chunk_size,
         )
-        self._static_written = True
 
     def write_sample(self, k: int, rendered, jpegs: Sequence[bytes]) -> None:
-        scene, rig, case = self.scene, self.scene.rig, self.case
-        t_key = rendered.lidar_time_us * 1000
-        messages = [
-            (
-                t_key,
-                TF_TOPIC,
-                _frame_transform("map", "base_link", rendered.lidar_ego2global, t_key),
-            )
-        ]
-        h, w = rig["image_hw"]
-        for c, cam in enumerate(CAMERA_NAMES):
-            t_cam = rendered.camera_times_us[c] * 1000
-            pose = _frame_transform("map", "base_link", rendered.camera_ego2global[c], t_cam)
-            messages.append((t_cam, TF_TOPIC, pose))
-            K = rig["K"][c]
-            P = np.concatenate([K, np.zeros((3, 1))], axis=1)
-            info = CameraCalibration(
-                timestamp=_to_stamp(t_cam),
-                frame_id=case(cam),
-                width=w,
-                height=h,
-                distortion_model=rig.get("model", "pinhole"),
-                D=list(rig.get("D", ())),
-                K=K.ravel().tolist(),
-                R=np.eye(3).ravel().tolist(),
-                P=P.ravel().tolist(),
-            )
-            messages.append((t_key, f"/{case(cam)}/camera_info", info))
-            image = CompressedImage(
-                timestamp=_to_stamp(t_cam), frame_id=case(cam), data=jpegs[c], format="jpeg"
-            )
-            messages.append((t_key, f"/{case(cam)}/image_rect_compressed", image))
-        sample_token = _token(scene.seed, scene.name, "sample", k)
-        update = SceneUpdate()
+        """Keyframe `k` of the scene (`synthetic.RenderedSample`) with its six JPEGs."""
+        scene = self.scene
+        boxes = []
         for m in range(len(rendered.instance)):
-            update.entities.append(_annotation_entity(scene, rendered, m, t_key, sample_token))
-        messages.append((t_key, ANNOTATION_TOPIC, update))
-        messages.sort(key=lambda m: m[0])  # stable: same-time messages keep their order
-        if not self._static_written:
-            self._write_static(messages[0][0])
-        for log_time, topic, message in messages:
-            self.raw.write(topic, message, log_time)
+            attr = int(rendered.attribute[m])
+            boxes.append(
+                McapBox(
+                    instance=_token(scene.seed, scene.name, "instance", int(rendered.instance[m])),
+                    category=DETECTION_TO_CATEGORY[CLASS_NAMES[int(rendered.label[m])]],
+                    translation=rendered.translation[m],
+                    rotation=poses.quat_to_matrix(poses.yaw_to_quat(float(rendered.yaw[m]))),
+                    size_wlh=rendered.size_wlh[m],
+                    attribute=ATTRIBUTE_NAMES[attr] if attr >= 0 else "",
+                    visibility=int(rendered.visibility[m]),
+                    num_lidar_pts=int(rendered.num_lidar_pts[m]),
+                    num_radar_pts=int(rendered.num_radar_pts[m]),
+                )
+            )
+        self.write_keyframe(
+            rendered.lidar_time_us * 1000,
+            rendered.lidar_ego2global,
+            [t * 1000 for t in rendered.camera_times_us],
+            rendered.camera_ego2global,
+            jpegs,
+            boxes,
+            _token(scene.seed, scene.name, "sample", k),
+        )
 
     def close(self) -> None:
-        if not self._static_written:
-            self._write_static(self.scene.start_time_us * 1000)
-        self.raw.close()
+        super().close(self.scene.start_time_us * 1000)
 
 
 def _check_detections(
