@@ -5,8 +5,11 @@ written by `mcap_io.KeyframeMcapWriter` (the one writer of that layout; the synt
 world writes through it too), so a real split can be viewed in an MCAP viewer and read
 back by `McapSource` into the frames its own reader gives. Each file is written as
 `NAME.mcap.tmp` and renamed when complete: an interrupted conversion leaves no file that
-looks complete. Everything a scene needs (tables, image files) is checked before its
-file is opened; a missing or broken one raises `DataFormatError` naming it.
+looks complete. The split each file belongs to is merged into `out_dir/splits.json`
+(under 'mcap', what `make_source` reads for MCAP), so `--config.data.source=mcap` selects
+the same scenes for 'train' / 'val' as the original dataset. Everything the chosen
+scenes need (tables, image files) is checked before the first file is opened; a missing
+or broken one raises `DataFormatError` naming it.
 
 nuScenes (`convert_nuscenes`): from the raw tables, not the processed frames (those lose
 the per-camera ego poses). Per keyframe (sample): the LIDAR_TOP keyframe's ego pose at
@@ -36,6 +39,8 @@ no sample token (the reader names it `<file>@<log time>`).
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 from collections.abc import Callable, Sequence
 
@@ -43,6 +48,7 @@ import numpy as np
 
 from bevjax import poses
 from bevjax.data import nuscenes, waymo
+from bevjax.data import splits as splits_lib
 from bevjax.data.common import (
     ATTRIBUTE_NAMES,
     CAMERA_NAMES,
@@ -51,6 +57,7 @@ from bevjax.data.common import (
     LIDAR_NAME,
     DataFormatError,
     decode_jpeg,
+    read_json,
 )
 from bevjax.data.mcap_io import KeyframeMcapWriter, McapBox, McapCamera
 
@@ -61,7 +68,7 @@ WAYMO_MCAP_CAMERAS = {name: f"CAM_{name}" for name in waymo.WAYMO_CAMERAS}
 
 def _write_atomic(path: str, write: Callable[[str], None]) -> None:
     """`write(tmp)` to `path + '.tmp'`, then rename it to `path`; on any error (or an
-    interrupt) the temporary file is removed and nothing is left at `path`."""
+    interrupt) the temporary file is removed and `path` is left as it was."""
     tmp = path + ".tmp"
     try:
         write(tmp)
@@ -87,6 +94,30 @@ def _write_scene(path: str, cameras, sensors, scene: str, keyframes: list[dict])
             writer.abort()
             raise
         writer.close()
+
+    _write_atomic(path, write)
+
+
+def _record_splits(out_dir: str, splits: dict[str, list[str]]) -> None:
+    """Merge `splits` (split name -> scene names) into `out_dir/splits.json` under the
+    'mcap' key (`splits.split_scene_names(root, 'mcap', ...)`); a file in the flat form
+    (not keyed by version) is the user's and is left alone."""
+    path = os.path.join(out_dir, "splits.json")
+    data = (
+        read_json(path, dict, "an object of split name -> scene names")
+        if os.path.isfile(path)
+        else {}
+    )
+    if data and not any(isinstance(v, dict) for v in data.values()):
+        logging.warning("%s is not keyed by version: not adding the MCAP splits to it", path)
+        return
+    mcap = data.setdefault("mcap", {})
+    for name, scenes in splits.items():
+        mcap[name] = sorted(set(mcap.get(name, [])) | set(scenes))
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=1)
 
     _write_atomic(path, write)
 
@@ -255,6 +286,17 @@ def convert_nuscenes(
         written.append(path)
         if progress:
             progress(path)
+    converted = [name for name, _ in plans]
+    if split is not None:
+        _record_splits(out_dir, {split: converted})
+    else:  # each converted scene under the splits of its version that hold it
+        found = {}
+        for name in ("train", "val", "test"):
+            try:
+                found[name] = splits_lib.split_scene_names(root, version, name, converted)
+            except ValueError:  # a split this version does not have
+                pass
+        _record_splits(out_dir, {k: v for k, v in found.items() if v})
     return written
 
 
@@ -359,4 +401,6 @@ def convert_waymo(
         written.append(path)
         if progress:
             progress(path)
+    canonical = {"training": "train", "validation": "val", "testing": "test"}[split_dir]
+    _record_splits(out_dir, {canonical: [context for context, _ in plans]})
     return written
