@@ -8,7 +8,10 @@ Layout read and written (the public nuScenes-to-MCAP converter's):
   /tf                           foxglove.FrameTransform: map -> base_link (ego pose, over
                                 time), base_link -> CAM_* / LIDAR_TOP (calibration)
   /markers/annotations          foxglove.SceneUpdate: one entity per box (id = instance),
-                                a cube in frame 'map' (size x = length, y = width)
+                                a cube in frame 'map' (size x = length, y = width);
+                                metadata category, attribute, visibility, num_lidar_pts,
+                                num_radar_pts, sample_token, optional velocity
+                                ('vx,vy,vz' global: used instead of a centre difference)
 Topics and frame ids may be upper- or lower-case (newer files). Chunks may be zstd or lz4.
 
 `McapSource(paths)` finds the keyframes (the log times of /markers/annotations, with each
@@ -39,8 +42,12 @@ every other keyframe is read as in the intact file, and `frames_lost` says how m
 were lost (exact when the file carries the 'bevjax' metadata record with the keyframe
 count, else the incomplete and dropped keyframes seen).
 
-Writing (`SceneMcapWriter`, `McapDetectionWriter`): zstd chunks, messages in log-time
-order, the data-section CRC written; a copied input keeps its metadata and attachments.
+Writing: `KeyframeMcapWriter` is the one writer of the layout above (used by
+`SceneMcapWriter` for the synthetic world and by `bevjax.data.to_mcap` for nuScenes and
+Waymo splits; its 'bevjax' metadata record names the cameras, which `McapSource` then
+takes by default); `McapDetectionWriter` writes detections. Zstd chunks, messages in
+log-time order, the data-section CRC written; a copied input keeps its metadata and
+attachments.
 """
 
 from __future__ import annotations
