@@ -29,6 +29,9 @@ def _define_flags() -> None:
     )
     flags.DEFINE_string("out", None, "Output directory (one .mcap per scene / context).")
     flags.DEFINE_list("scenes", None, "Only these scene names / context names.")
+    flags.DEFINE_bool(
+        "waymo_visible_only", False, "Waymo: only the boxes a camera sees (default: every box)."
+    )
 
 
 def main(argv) -> None:

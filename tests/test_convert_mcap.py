@@ -150,3 +150,17 @@ def test_script_converts_a_split(small_synthetic_dataset, tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     assert "1 MCAP files" in result.stdout
     assert sorted(os.listdir(out)) == ["scene-0001.mcap", "splits.json"]
+
+
+def test_waymo_subset_of_contexts_and_visible_boxes(waymo_mcap, tmp_path):
+    root = waymo_mcap[0]
+    out = str(tmp_path / "out")
+    paths = to_mcap.convert_waymo(root, "training", out, contexts=["ctx_a"], visible_only=True)
+    assert [os.path.basename(p) for p in paths] == ["ctx_a.mcap"]
+    way = W.WaymoSource(root, "train", classes="all", contexts=["ctx_a"], undistort=False)
+    mc = McapSource(out)
+    assert len(mc) == len(way) == 3
+    for i in range(3):  # car_behind (no camera) and the sign are not written
+        assert mc[i]["gt_labels"].tolist() == way.annotations(i)["gt_labels"].tolist() == [0, 0, 8]
+    with pytest.raises(DataFormatError, match="ctx_zzz"):
+        to_mcap.convert_waymo(root, "train", str(tmp_path / "none"), contexts=["ctx_a", "ctx_zzz"])

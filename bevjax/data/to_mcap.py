@@ -22,15 +22,15 @@ sample token. Velocities are not written: the reader takes the devkit's centre
 difference over the same neighbouring annotations the tables link.
 
 Waymo v2 (`convert_waymo`): frames of each context in time order, through `WaymoSource`'s
-table reading (classes 'all', every box whatever camera sees it). Cameras FRONT ..
-SIDE_RIGHT become CAM_FRONT .. CAM_SIDE_RIGHT; their calibration is the Waymo extrinsic
-turned from the Waymo camera axes (x forward, y left, z up) into the optical frame (x
-right, y down, z forward), the pinhole K and Waymo's k1, k2, p1, p2, k3 as plumb_bob D
-(OpenCV's model, which `McapSource` rectifies): the images are the original JPEGs,
-distorted. All five images of a frame carry the frame's timestamp and pose (as
-`WaymoSource`, which has no per-camera pose). Boxes: TYPE_VEHICLE as 'vehicle.car',
-TYPE_PEDESTRIAN as 'human.pedestrian.adult', TYPE_CYCLIST as 'vehicle.bicycle'
-(`WaymoSource`'s classes); signs and unknown objects are skipped. Waymo's measured speed
+table reading. Cameras FRONT .. SIDE_RIGHT become CAM_FRONT .. CAM_SIDE_RIGHT; their
+calibration is the Waymo extrinsic turned from the Waymo camera axes (x forward, y left,
+z up) into the optical frame (x right, y down, z forward), the pinhole K and Waymo's k1,
+k2, p1, p2, k3 as plumb_bob D (OpenCV's model, which `McapSource` rectifies): the images
+are the original JPEGs, distorted. All five images of a frame carry the frame's
+timestamp and pose (as `WaymoSource`, which has no per-camera pose). Boxes:
+TYPE_VEHICLE as 'vehicle.car', TYPE_PEDESTRIAN as 'human.pedestrian.adult', TYPE_CYCLIST
+as 'vehicle.bicycle' (`WaymoSource`'s classes 'all'); signs and unknown objects are
+skipped; every box, or with `visible_only` those a camera sees. Waymo's measured speed
 goes in each box's 'velocity' metadata (global; NaN without one), which the reader takes
 instead of a centre difference; 'num_cams' and 'difficulty' are written for viewing only
 (`McapSource` frames have no gt_num_cams / gt_difficulty). A frame without any box keeps
@@ -238,6 +238,11 @@ def _nuscenes_scene(tables, lookups, scene: dict, root: str, category_of: dict):
                 "sample_token": token,
             }
         )
+    if not keyframes:
+        raise DataFormatError(
+            f"{tables.path('scene')}: scene {scene['name']} has no samples "
+            f"(first_sample_token {scene['first_sample_token']!r})"
+        )
     return cameras, {LIDAR_NAME: lidar2ego}, keyframes
 
 
@@ -366,9 +371,11 @@ def convert_waymo(
     out_dir: str,
     contexts: Sequence[str] | None = None,
     progress: Callable[[str], None] | None = None,
+    visible_only: bool = False,
 ) -> list[str]:
     """Write one MCAP file per context of the Waymo v2 `split` ('train' / 'training',
-    'val' / 'validation', ...; `contexts`: only these) to `out_dir/<context>.mcap`.
+    'val' / 'validation', ...; `contexts`: only these) to `out_dir/<context>.mcap`;
+    `visible_only`: only the boxes a camera sees (the paper's setting), else every box.
 
     Returns the paths written, in context-name order (`WaymoSource`'s scene order).
     """
@@ -376,7 +383,12 @@ def convert_waymo(
         raise ValueError(f"unknown Waymo split {split!r} (one of {sorted(waymo.SPLIT_DIRS)})")
     split_dir = waymo.SPLIT_DIRS[split]
     source = waymo.WaymoSource(
-        root, split, classes="all", visible_only=False, undistort=False, contexts=contexts
+        root,
+        split,
+        classes="all",
+        visible_only=visible_only,
+        undistort=False,
+        contexts=contexts,
     )
     by_scene: dict[int, list[int]] = {}
     for i, scene_id in enumerate(source.scene_ids):
