@@ -45,7 +45,7 @@ def main(argv) -> None:
     start = time.perf_counter()
 
     def progress(path: str) -> None:
-        print(f"wrote {path} ({os.path.getsize(path) / 1e6:.1f} MB)", flush=True)
+        print(f"wrote {path} ({os.path.getsize(path) / 1e6:.2f} MB)", flush=True)
 
     if values.source == "nuscenes":
         paths = to_mcap.convert_nuscenes(
@@ -59,7 +59,7 @@ def main(argv) -> None:
         )
     size = sum(os.path.getsize(p) for p in paths)
     print(
-        f"{len(paths)} MCAP files, {size / 1e6:.1f} MB, in {values.out} "
+        f"{len(paths)} MCAP files, {size / 1e6:.2f} MB, in {values.out} "
         f"({time.perf_counter() - start:.1f} s)"
     )
 
