@@ -164,3 +164,24 @@ def test_waymo_subset_of_contexts_and_visible_boxes(waymo_mcap, tmp_path):
         assert mc[i]["gt_labels"].tolist() == way.annotations(i)["gt_labels"].tolist() == [0, 0, 8]
     with pytest.raises(DataFormatError, match="ctx_zzz"):
         to_mcap.convert_waymo(root, "train", str(tmp_path / "none"), contexts=["ctx_a", "ctx_zzz"])
+
+
+def test_a_malformed_velocity_is_an_error_naming_the_annotation():
+    from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+
+    from bevjax.data import mcap_io
+
+    entity = SceneEntity(
+        id="inst-7",
+        metadata=[
+            KeyValuePair(key="category", value="vehicle.car"),
+            KeyValuePair(key="velocity", value="1.0,2.0"),
+        ],
+    )
+    with pytest.raises(ValueError, match="'inst-7' has velocity '1.0,2.0', expected three"):
+        mcap_io._entity_boxes(entity)
+    entity.metadata[1].value = "1.5,nan,0"
+    entity.cubes.add().pose.orientation.w = 1.0
+    (box,) = mcap_io._entity_boxes(entity)
+    np.testing.assert_array_equal(box["velocity"], [1.5, np.nan, 0.0])
