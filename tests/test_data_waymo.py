@@ -57,130 +57,56 @@ def world_from_vehicle(k: int) -> np.ndarray:
     return poses.make_transform(_yaw(30.0 + 2.0 * k), np.array([100.0 + 1.5 * k, 50.0, 3.0]))
 
 
-def _transforms(matrices) -> pa.Array:
-    return pa.array([np.asarray(m, np.float64).ravel().tolist() for m in matrices],
-                    pa.list_(pa.float64(), 16))  # fmt: skip
-
-
-def _write(root, split, component, context, columns: dict) -> str:
-    path = os.path.join(root, split, component, f"{context}.parquet")
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    pq.write_table(pa.table(columns), path, row_group_size=4)  # several row groups
-    return path
-
-
 def write_context(root, split, context, frames=3, visibility="projected", distortion=()):
-    """One context of `frames` 10 Hz frames: camera_image, camera_calibration, lidar_box,
-    vehicle_pose, plus projected_lidar_box ('projected') or lidar_camera_synced_box
-    ('synced') or neither ('none': the reader projects). `distortion` = (camera index,
-    k1) pairs."""
+    """One context of `frames` 10 Hz frames through the library's `WaymoContextWriter`:
+    camera_image (row groups of 4 rows, so frames straddle them), camera_calibration,
+    lidar_box, vehicle_pose, plus projected_lidar_box ('projected') or
+    lidar_camera_synced_box ('synced') or neither ('none': the reader projects).
+    `distortion` = (camera index, k1) pairs."""
     times = [T0 + 100_000 * k for k in range(frames)]
-    s = pa.string()
-    n = len(RIG)
-    D = np.zeros((n, 5))
+    D = np.zeros((len(RIG), 5))
     for c, k1 in distortion:
         D[c, 0] = k1
-    cal = {
-        "key.segment_context_name": pa.array([context] * n, s),
-        "key.camera_name": pa.array([c[1] for c in RIG], pa.int8()),
-    }
-    cy = [CY_FRONT if c[4][0] == 64 else CY_SIDE for c in RIG]
-    for name, values in (("f_u", [F] * n), ("f_v", [F] * n), ("c_u", [CX_FRONT] * n),
-                         ("c_v", cy)):  # fmt: skip
-        cal[f"[CameraCalibrationComponent].intrinsic.{name}"] = pa.array(values, pa.float64())
-    for i, name in enumerate(("k1", "k2", "p1", "p2", "k3")):
-        cal[f"[CameraCalibrationComponent].intrinsic.{name}"] = pa.array(D[:, i], pa.float64())
-    cal["[CameraCalibrationComponent].extrinsic.transform"] = _transforms(map(extrinsic, RIG))
-    cal["[CameraCalibrationComponent].width"] = pa.array([c[4][1] for c in RIG], pa.int32())
-    cal["[CameraCalibrationComponent].height"] = pa.array([c[4][0] for c in RIG], pa.int32())
-    cal["[CameraCalibrationComponent].rolling_shutter_direction"] = pa.array([2] * n, pa.int8())
-    _write(root, split, "camera_calibration", context, cal)
-
-    rows = [(t, cam) for t in times for cam in RIG]
-    images = []
-    for k, (_, cam) in enumerate(rows):
-        h, w = cam[4]
-        image = np.zeros((h, w, 3), np.uint8)
-        image[..., 0] = 40 * cam[1]
-        image[..., 1] = np.arange(w, dtype=np.uint8)[None] * 2
-        image[..., 2] = 10 * (k % 7)
-        images.append(cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))[1].tobytes())
-    img = {
-        "key.segment_context_name": pa.array([context] * len(rows), s),
-        "key.frame_timestamp_micros": pa.array([t for t, _ in rows], pa.int64()),
-        "key.camera_name": pa.array([c[1] for _, c in rows], pa.int8()),
-        "[CameraImageComponent].image": pa.array(images, pa.binary()),
-        "[CameraImageComponent].pose.transform": _transforms(
-            [world_from_vehicle(times.index(t)) for t, _ in rows]
-        ),
-        "[CameraImageComponent].velocity.linear_velocity.x":
-            pa.array([15.0] * len(rows), pa.float32()),
-        "[CameraImageComponent].pose_timestamp":
-            pa.array([t * 1e-6 for t, _ in rows], pa.float64()),
-        "[CameraImageComponent].rolling_shutter_params.shutter": pa.array([0.01] * len(rows)),
-    }  # fmt: skip
-    _write(root, split, "camera_image", context, img)
-
-    _write(root, split, "vehicle_pose", context, {
-        "key.segment_context_name": pa.array([context] * frames, s),
-        "key.frame_timestamp_micros": pa.array(times, pa.int64()),
-        "[VehiclePoseComponent].world_from_vehicle.transform": _transforms(
-            [world_from_vehicle(k) for k in range(frames)]
-        ),
-    })  # fmt: skip
-
-    # Every box moves with its speed from frame to frame (0.1 s).
-    entries = [(t, k, b) for k, t in enumerate(times) for b in BOXES]
-    box = {
-        "key.segment_context_name": pa.array([context] * len(entries), s),
-        "key.frame_timestamp_micros": pa.array([t for t, _, _ in entries], pa.int64()),
-        "key.laser_object_id": pa.array([b[0] for _, _, b in entries], s),
-    }
-    for a, axis in enumerate("xyz"):
-        box[f"[LiDARBoxComponent].box.center.{axis}"] = pa.array(
-            [b[2][a] + (0.1 * k * b[5][a] if a < 2 else 0.0) for _, k, b in entries], pa.float64()
+    cameras = [
+        W.WaymoCamera(
+            camera_id=cam[1],
+            K=np.array(
+                [[F, 0, CX_FRONT], [0, F, CY_FRONT if cam[4][0] == 64 else CY_SIDE], [0, 0, 1.0]]
+            ),  # fmt: skip
+            extrinsic=extrinsic(cam),
+            hw=cam[4],
+            distortion=D[i],
         )
-        box[f"[LiDARBoxComponent].box.size.{axis}"] = pa.array(
-            [b[3][a] for _, _, b in entries], pa.float64()
-        )
-    box["[LiDARBoxComponent].box.heading"] = pa.array([b[4] for _, _, b in entries], pa.float64())
-    box["[LiDARBoxComponent].type"] = pa.array([b[1] for _, _, b in entries], pa.int8())
-    points = pa.array([b[6] for _, _, b in entries], pa.int64())
-    box["[LiDARBoxComponent].num_lidar_points_in_box"] = points
-    box["[LiDARBoxComponent].num_top_lidar_points_in_box"] = points
-    for a, axis in enumerate("xyz"):
-        box[f"[LiDARBoxComponent].speed.{axis}"] = pa.array(
-            [b[5][a] if a < 2 else 0.0 for _, _, b in entries], pa.float64()
-        )
-    box["[LiDARBoxComponent].difficulty_level.detection"] = pa.array([1] * len(entries), pa.int8())
-    box["[LiDARBoxComponent].difficulty_level.tracking"] = pa.array([1] * len(entries), pa.int8())
-    _write(root, split, "lidar_box", context, box)
-
+        for i, cam in enumerate(RIG)
+    ]
     seen = {"car_front": [1, 2], "car_sparse": [3, 5], "walker": [1], "sign": [1]}
-    if visibility == "projected":
-        proj = [(t, o, c) for t in times for o, cams in seen.items() for c in cams]
-        _write(root, split, "projected_lidar_box", context, {
-            "key.segment_context_name": pa.array([context] * len(proj), s),
-            "key.frame_timestamp_micros": pa.array([t for t, _, _ in proj], pa.int64()),
-            "key.camera_name": pa.array([c for _, _, c in proj], pa.int8()),
-            "key.laser_object_id": pa.array([o for _, o, _ in proj], s),
-            "[ProjectedLiDARBoxComponent].box.center.x": pa.array([10.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].box.center.y": pa.array([10.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].box.size.x": pa.array([5.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].box.size.y": pa.array([5.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].type": pa.array([1] * len(proj), pa.int8()),
-        })  # fmt: skip
-    elif visibility == "synced":
-        most = [seen.get(b[0], [0])[0] for _, _, b in entries]
-        _write(root, split, "lidar_camera_synced_box", context, {
-            "key.segment_context_name": pa.array([context] * len(entries), s),
-            "key.frame_timestamp_micros": pa.array([t for t, _, _ in entries], pa.int64()),
-            "key.laser_object_id": pa.array([b[0] for _, _, b in entries], s),
-            "[LiDARCameraSyncedBoxComponent].most_visible_camera_name": pa.array(most, pa.int8()),
-            "[LiDARCameraSyncedBoxComponent].camera_synced_box.heading": pa.array(
-                [b[4] for _, _, b in entries], pa.float64()
-            ),
-        })  # fmt: skip
+    writer = W.WaymoContextWriter(
+        root, split, context, cameras, visibility=visibility, row_group_size=4
+    )
+    for k, t in enumerate(times):
+        images = []
+        for c, cam in enumerate(RIG):
+            h, w = cam[4]
+            image = np.zeros((h, w, 3), np.uint8)
+            image[..., 0] = 40 * cam[1]
+            image[..., 1] = np.arange(w, dtype=np.uint8)[None] * 2
+            image[..., 2] = 10 * ((k * len(RIG) + c) % 7)
+            images.append(cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))[1].tobytes())
+        # Every box moves with its speed from frame to frame (0.1 s).
+        boxes = W.WaymoBoxes(
+            object_ids=[b[0] for b in BOXES],
+            types=np.array([b[1] for b in BOXES]),
+            center=np.array([b[2] for b in BOXES])
+            + 0.1 * k * np.array([(*b[5], 0.0) for b in BOXES]),
+            size_lwh=np.array([b[3] for b in BOXES]),
+            heading=np.array([b[4] for b in BOXES]),
+            num_points=np.array([b[6] for b in BOXES]),
+            speed=np.array([b[5] for b in BOXES]),
+            cameras=[seen.get(b[0], []) for b in BOXES],
+            camera_boxes=[[(10.0, 10.0, 5.0, 5.0)] * len(seen.get(b[0], [])) for b in BOXES],
+        )
+        writer.add_frame(t, world_from_vehicle(k), images, boxes)
+    writer.close()
 
 
 @pytest.fixture(scope="module")

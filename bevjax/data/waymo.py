@@ -47,6 +47,7 @@ missing column, a camera without calibration or image.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 from collections.abc import Sequence
@@ -595,3 +596,288 @@ def _row_group_images(path: str, group: int) -> list[bytes]:
     import pyarrow.parquet as pq
 
     return pq.ParquetFile(path).read_row_group(group, columns=[IMAGE]).column(IMAGE).to_pylist()
+
+
+# ------------------------------------------------------------------ the writer
+VISIBILITY_COMPONENTS = ("projected", "synced", "both", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class WaymoCamera:
+    """One camera of a context's calibration, in Waymo's conventions.
+
+    camera_id: camera_image.CameraName (1..5 = FRONT .. SIDE_RIGHT).
+    K: `[3, 3]` pinhole intrinsics (f_u, f_v, c_u, c_v are read from it).
+    extrinsic: `[4, 4]` camera -> vehicle, camera axes x forward, y left, z up.
+    hw: (height, width) of its images.
+    distortion: `[5]` k1, k2, p1, p2, k3 (OpenCV's plumb_bob order).
+    """
+
+    camera_id: int
+    K: np.ndarray
+    extrinsic: np.ndarray
+    hw: tuple[int, int]
+    distortion: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(5))
+
+
+@dataclasses.dataclass
+class WaymoBoxes:
+    """The lidar_box rows of one frame (M boxes), vehicle frame.
+
+    object_ids `[M]` str (key.laser_object_id: the same object keeps its id across
+    frames), types `[M]` box.BoxType, center `[M, 3]`, size_lwh `[M, 3]` (size.x is the
+    length along the heading, size.y the width), heading `[M]` rad, num_points `[M]`;
+    optional speed `[M, 2]` (m/s, vehicle axes), difficulty `[M]` (1 / 2; default 1);
+    cameras: per box the camera ids that see it, most visible first (projected_lidar_box
+    rows; the first is lidar_camera_synced_box's most_visible_camera_name, 0 for none);
+    camera_boxes: per box and camera the image box (center u, center v, width, height px).
+    """
+
+    object_ids: Sequence[str]
+    types: np.ndarray
+    center: np.ndarray
+    size_lwh: np.ndarray
+    heading: np.ndarray
+    num_points: np.ndarray
+    speed: np.ndarray | None = None
+    difficulty: np.ndarray | None = None
+    cameras: Sequence[Sequence[int]] = ()
+    camera_boxes: Sequence[Sequence[Sequence[float]]] | None = None
+
+
+class WaymoContextWriter:
+    """Writes one context (segment) in the v2 Parquet layout `WaymoSource` reads:
+    `<root>/<split folder>/<component>/<context>.parquet` for camera_calibration,
+    camera_image, vehicle_pose, lidar_box and, by `visibility`, projected_lidar_box
+    ('projected'), lidar_camera_synced_box ('synced'), both or neither ('none').
+
+    Column names and types are the release's (v2 `component.py` flattening: int8 camera
+    names and box types, int64 micros, float64 numbers, transforms as lists of 16
+    float64). `add_frame` per frame in time order, then `close()` (or use `with`); the
+    camera_image rows are written in row groups of `row_group_size` rows (default: one
+    frame's cameras).
+    """
+
+    def __init__(
+        self,
+        root: str,
+        split: str,
+        context: str,
+        cameras: Sequence[WaymoCamera],
+        *,
+        visibility: str = "projected",
+        row_group_size: int | None = None,
+    ):
+        if split not in SPLIT_DIRS:
+            raise ValueError(f"unknown Waymo split {split!r} (one of {sorted(SPLIT_DIRS)})")
+        if visibility not in VISIBILITY_COMPONENTS:
+            raise ValueError(
+                f"visibility must be one of {VISIBILITY_COMPONENTS}, got {visibility!r}"
+            )
+        ids = [int(c.camera_id) for c in cameras]
+        if not ids or len(set(ids)) != len(ids) or not all(1 <= i <= 5 for i in ids):
+            raise ValueError(f"cameras need distinct camera ids in 1..5, got {ids}")
+        self.root, self.split_dir, self.context = root, SPLIT_DIRS[split], context
+        self.cameras, self.visibility = tuple(cameras), visibility
+        self.row_group_size = int(row_group_size or len(cameras))
+        self._images: list[tuple[int, int, bytes, np.ndarray]] = []  # time, camera, jpeg, pose
+        self._poses: list[tuple[int, np.ndarray]] = []
+        self._boxes: list[tuple[int, WaymoBoxes]] = []
+        self._closed = False
+
+    def __enter__(self) -> WaymoContextWriter:
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            self.close()
+
+    def add_frame(
+        self,
+        time_us: int,
+        world_from_vehicle: np.ndarray,
+        images: Sequence[bytes],
+        boxes: WaymoBoxes | None = None,
+        image_poses: np.ndarray | None = None,
+    ) -> None:
+        """One frame: `images` (JPEG bytes, in the order of `cameras`), the vehicle pose
+        `[4, 4]`, its boxes, and the vehicle pose at each image's capture `[N, 4, 4]`
+        (camera_image's pose column; default the frame's)."""
+        if len(images) != len(self.cameras):
+            raise ValueError(
+                f"frame {time_us}: {len(images)} images for {len(self.cameras)} cameras"
+            )
+        pose = np.asarray(world_from_vehicle, np.float64).reshape(4, 4)
+        poses_at = (
+            np.broadcast_to(pose, (len(images), 4, 4)) if image_poses is None else image_poses
+        )
+        for cam, blob, at in zip(self.cameras, images, poses_at, strict=True):
+            self._images.append((int(time_us), int(cam.camera_id), bytes(blob), np.asarray(at)))
+        self._poses.append((int(time_us), pose))
+        if boxes is not None:
+            self._boxes.append((int(time_us), boxes))
+
+    # ---------------------------------------------------------------- files
+    def _write(self, component: str, columns: dict, row_group_size: int | None = None) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        path = component_path(self.root, self.split_dir, component, self.context)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        pq.write_table(pa.table(columns), path, row_group_size=row_group_size)
+
+    def close(self) -> None:
+        """Write every component file (once)."""
+        if self._closed:
+            return
+        self._closed = True
+        import pyarrow as pa
+
+        f64, i8, i64, s = pa.float64(), pa.int8(), pa.int64(), pa.string()
+
+        def transforms(matrices) -> pa.Array:
+            return pa.array(
+                [np.asarray(m, np.float64).ravel().tolist() for m in matrices],
+                pa.list_(f64, 16),
+            )
+
+        def keys(n: int) -> dict:
+            return {KEY_CONTEXT: pa.array([self.context] * n, s)}
+
+        cams = self.cameras
+        cal = {**keys(len(cams)), KEY_CAMERA: pa.array([c.camera_id for c in cams], i8)}
+        K = np.stack([np.asarray(c.K, np.float64) for c in cams])
+        for column, values in zip(INTRINSIC, (K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]),
+                                  strict=True):  # fmt: skip
+            cal[column] = pa.array(values, f64)
+        D = np.zeros((len(cams), 5))
+        for i, c in enumerate(cams):
+            d = np.ravel(np.asarray(c.distortion, np.float64))
+            if len(d) > 5:
+                raise ValueError(f"camera {c.camera_id}: {len(d)} distortion values, Waymo has 5")
+            D[i, : len(d)] = d
+        for i, column in enumerate(DISTORTION):
+            cal[column] = pa.array(D[:, i], f64)
+        cal[EXTRINSIC] = transforms(c.extrinsic for c in cams)
+        cal[WIDTH] = pa.array([int(c.hw[1]) for c in cams], pa.int32())
+        cal[HEIGHT] = pa.array([int(c.hw[0]) for c in cams], pa.int32())
+        # GLOBAL_SHUTTER (5 in RollingShutterReadOutDirection): the images are instants.
+        cal[f"{_CAL}.rolling_shutter_direction"] = pa.array([5] * len(cams), i8)
+        self._write("camera_calibration", cal)
+
+        rows = self._images
+        self._write(
+            "camera_image",
+            {
+                **keys(len(rows)),
+                KEY_TIME: pa.array([t for t, _, _, _ in rows], i64),
+                KEY_CAMERA: pa.array([c for _, c, _, _ in rows], i8),
+                IMAGE: pa.array([b for _, _, b, _ in rows], pa.binary()),
+                "[CameraImageComponent].pose.transform": transforms(p for *_, p in rows),
+                "[CameraImageComponent].pose_timestamp": pa.array(
+                    [1e-6 * t for t, _, _, _ in rows], f64
+                ),
+                "[CameraImageComponent].rolling_shutter_params.shutter": pa.array(
+                    [0.0] * len(rows), f64
+                ),
+            },
+            row_group_size=self.row_group_size,
+        )
+        self._write(
+            "vehicle_pose",
+            {
+                **keys(len(self._poses)),
+                KEY_TIME: pa.array([t for t, _ in self._poses], i64),
+                POSE: transforms(p for _, p in self._poses),
+            },
+        )
+        self._write_boxes(pa, keys, f64, i8, i64, s)
+
+    def _write_boxes(self, pa, keys, f64, i8, i64, s) -> None:
+        times, ids, types, center, size, heading, points, speed, level = ([] for _ in range(9))
+        seen: list[tuple[int, str, int, Sequence[float]]] = []  # time, object, camera, 2D box
+        most: list[int] = []
+        for t, b in self._boxes:
+            m = len(b.object_ids)
+            times += [t] * m
+            ids += [str(o) for o in b.object_ids]
+            types.append(np.asarray(b.types).reshape(m))
+            center.append(np.asarray(b.center, np.float64).reshape(m, 3))
+            size.append(np.asarray(b.size_lwh, np.float64).reshape(m, 3))
+            heading.append(np.asarray(b.heading, np.float64).reshape(m))
+            points.append(np.asarray(b.num_points).reshape(m))
+            sp = np.full((m, 2), np.nan) if b.speed is None else np.asarray(b.speed, np.float64)
+            speed.append(sp.reshape(m, 2))
+            level.append(
+                np.ones(m) if b.difficulty is None else np.asarray(b.difficulty).reshape(m)
+            )
+            cameras = list(b.cameras) or [()] * m
+            if len(cameras) != m:
+                raise ValueError(f"frame {t}: cameras for {len(cameras)} of {m} boxes")
+            for k, (o, cams) in enumerate(zip(b.object_ids, cameras, strict=True)):
+                most.append(int(cams[0]) if len(cams) else 0)
+                for j, c in enumerate(cams):
+                    box2d = (np.nan,) * 4 if b.camera_boxes is None else b.camera_boxes[k][j]
+                    seen.append((t, str(o), int(c), box2d))
+        n = len(times)
+
+        def cat(parts, shape):
+            return np.concatenate(parts).reshape(shape) if parts else np.zeros(shape)
+
+        center, size = cat(center, (n, 3)), cat(size, (n, 3))
+        speed = cat(speed, (n, 2))
+        box = {
+            **keys(n),
+            KEY_TIME: pa.array(times, i64),
+            KEY_OBJECT: pa.array(ids, s),
+            **{c: pa.array(center[:, a], f64) for a, c in enumerate(BOX_CENTER)},
+            **{c: pa.array(size[:, a], f64) for a, c in enumerate(BOX_SIZE)},
+            BOX_HEADING: pa.array(cat(heading, (n,)), f64),
+            BOX_TYPE: pa.array(cat(types, (n,)).astype(np.int8), i8),
+            BOX_POINTS: pa.array(cat(points, (n,)).astype(np.int64), i64),
+            f"{_BOX}.num_top_lidar_points_in_box": pa.array(
+                cat(points, (n,)).astype(np.int64), i64
+            ),
+            # NaN speed (unknown) is a null, as the release leaves it.
+            **{
+                c: pa.array(speed[:, a], f64, mask=np.isnan(speed[:, a]))
+                for a, c in enumerate(BOX_SPEED)
+            },
+            f"{_BOX}.speed.z": pa.array(np.zeros(n), f64, mask=np.isnan(speed[:, 0])),
+            BOX_DIFFICULTY: pa.array(cat(level, (n,)).astype(np.int8), i8),
+            f"{_BOX}.difficulty_level.tracking": pa.array(cat(level, (n,)).astype(np.int8), i8),
+        }
+        self._write("lidar_box", box)
+        if self.visibility in ("projected", "both"):
+            box2d = np.asarray([b for *_, b in seen], np.float64).reshape(len(seen), 4)
+            type_of = dict(
+                zip(zip(times, ids, strict=True), cat(types, (n,)).tolist(), strict=True)
+            )
+            proj = "[ProjectedLiDARBoxComponent]"
+            self._write(
+                "projected_lidar_box",
+                {
+                    **keys(len(seen)),
+                    KEY_TIME: pa.array([t for t, _, _, _ in seen], i64),
+                    KEY_CAMERA: pa.array([c for _, _, c, _ in seen], i8),
+                    KEY_OBJECT: pa.array([o for _, o, _, _ in seen], s),
+                    f"{proj}.box.center.x": pa.array(box2d[:, 0], f64),
+                    f"{proj}.box.center.y": pa.array(box2d[:, 1], f64),
+                    f"{proj}.box.size.x": pa.array(box2d[:, 2], f64),
+                    f"{proj}.box.size.y": pa.array(box2d[:, 3], f64),
+                    f"{proj}.type": pa.array([type_of[(t, o)] for t, o, _, _ in seen], i8),
+                },
+            )
+        if self.visibility in ("synced", "both"):
+            self._write(
+                "lidar_camera_synced_box",
+                {
+                    **keys(n),
+                    KEY_TIME: pa.array(times, i64),
+                    KEY_OBJECT: pa.array(ids, s),
+                    SYNCED_CAMERA: pa.array(most, i8),
+                    "[LiDARCameraSyncedBoxComponent].camera_synced_box.heading": pa.array(
+                        cat(heading, (n,)), f64
+                    ),
+                },
+            )
