@@ -24,7 +24,8 @@ over the cameras) mapped to nuScenes levels 1-4, and a LiDAR point-count stand-i
 zero-point filter matters). `bev_segmentation` rasterises car / vehicles / road / lane /
 ped_crossing masks on a BEV grid.
 
-`generate_synthetic` writes scenes as nuScenes tables + JPEGs and/or MCAP files.
+`generate_synthetic` writes scenes as nuScenes tables + JPEGs, MCAP files and / or Waymo
+v2 Parquet contexts.
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ from bevjax.data.common import (
 from bevjax.data.splits import deterministic_split
 
 SYNTHETIC_VERSION = "v1.0-synthetic"
+# What generate_synthetic writes: nuScenes tables + JPEGs, one MCAP file per scene, one
+# Waymo v2 context per scene (`waymo.SceneWaymoWriter`: five of the six cameras).
+FORMATS = ("nuscenes", "mcap", "waymo")
 WORLD_FILE = "synthetic_world.json"
 
 # Class-typical sizes (w, l, h in m; close to nuScenes means) and colours (RGB). Colours
@@ -496,7 +500,7 @@ def make_scene(
     sample_times[0] = 0.0
     start_time_us = 1_533_000_000_000_000 + (seed % 1000) * 10**10 + index * 10**8
     return Scene(
-        name=f"scene-{index:04d}",
+        name=scene_name(index),
         index=index,
         seed=seed,
         config=config,
@@ -512,6 +516,10 @@ def make_scene(
         sample_times=sample_times,
         start_time_us=start_time_us,
     )
+
+
+def scene_name(index: int) -> str:
+    return f"scene-{index:04d}"
 
 
 def _blocks_ego_lane(item: dict) -> bool:
@@ -841,6 +849,7 @@ class RenderedSample:
     visible_fraction: np.ndarray  # [M]
     num_lidar_pts: np.ndarray  # [M]
     num_radar_pts: np.ndarray  # [M]
+    camera_visible_px: np.ndarray | None = None  # [M, 6] visible pixels per camera
 
 
 def render_sample(scene: Scene, sample: int, renderer: Renderer) -> RenderedSample:
@@ -856,7 +865,7 @@ def render_sample(scene: Scene, sample: int, renderer: Renderer) -> RenderedSamp
 
     objs = scene.objects
     num = len(objs)
-    visible_px = np.zeros(num)
+    camera_visible_px = np.zeros((6, num))
     projected_px = np.zeros(num)
     images = []
     for cam in range(6):
@@ -866,7 +875,7 @@ def render_sample(scene: Scene, sample: int, renderer: Renderer) -> RenderedSamp
         centres, yaws = objs.poses(scene.road, t_cam)
         ids = np.zeros((h, w), np.uint16)
         _render_boxes(scene, renderer, cam, cam2global, centres, yaws, image, ids, projected_px)
-        visible_px += np.bincount(ids.ravel(), minlength=num + 1)[1:]
+        camera_visible_px[cam] = np.bincount(ids.ravel(), minlength=num + 1)[1:]
         if config.noise_sigma > 0:
             noise = np.empty(image.shape, np.int16)
             cv2.setRNGSeed(int(rng.integers(2**31 - 1)))  # opencv's fast generator, seeded
@@ -875,6 +884,7 @@ def render_sample(scene: Scene, sample: int, renderer: Renderer) -> RenderedSamp
             image = cv2.add(image, noise, dtype=cv2.CV_8U)  # saturating
         images.append(image)
 
+    visible_px = camera_visible_px.sum(axis=0)
     centres, yaws = objs.poses(scene.road, t_lidar)
     distance = np.linalg.norm(centres[:, :2] - lidar_pose[:2, 3], axis=1)
     keep = np.nonzero(distance <= config.annotation_range)[0]
@@ -901,6 +911,7 @@ def render_sample(scene: Scene, sample: int, renderer: Renderer) -> RenderedSamp
         visible_fraction=fraction[keep],
         num_lidar_pts=num_lidar[keep],
         num_radar_pts=num_radar[keep].astype(np.int64),
+        camera_visible_px=camera_visible_px[:, keep].T,
     )
 
 
@@ -1011,8 +1022,8 @@ def _subdivide(poly: np.ndarray, pieces: int) -> np.ndarray:
 
 # ---------------------------------------------------------------- generation
 def _generate_scene_worker(args) -> dict:
-    (root, seed, index, config, formats, rays) = args
-    from bevjax.data import mcap_io, nuscenes
+    (root, seed, index, config, formats, rays, waymo_split) = args
+    from bevjax.data import mcap_io, nuscenes, waymo
 
     scene = make_scene(seed, index, config)
     renderer = Renderer(scene.rig, rays)
@@ -1025,6 +1036,9 @@ def _generate_scene_worker(args) -> dict:
             scene,
             num_samples=len(scene.sample_times),
         )
+    waymo_writer = None
+    if "waymo" in formats:
+        waymo_writer = waymo.SceneWaymoWriter(root, waymo_split, scene)
     for k in range(len(scene.sample_times)):
         rendered = render_sample(scene, k, renderer)
         jpegs = [encode_jpeg(img, config.jpeg_quality) for img in rendered.images]
@@ -1032,10 +1046,14 @@ def _generate_scene_worker(args) -> dict:
             nuscenes.write_sample_images(root, scene, rendered, jpegs)
         if mcap_writer is not None:
             mcap_writer.write_sample(k, rendered, jpegs)
+        if waymo_writer is not None:
+            waymo_writer.write_sample(k, rendered, jpegs)
         rendered.images = []
         samples.append(rendered)
     if mcap_writer is not None:
         mcap_writer.close()
+    if waymo_writer is not None:
+        waymo_writer.close()
     return {"scene": _scene_summary(scene), "samples": samples}
 
 
@@ -1066,8 +1084,12 @@ def generate_synthetic(
     """Write a synthetic dataset under `root`; returns a summary (scenes, seconds).
 
     Layout: nuScenes tables `root/v1.0-synthetic/*.json` and JPEGs `root/samples/CAM_*/`
-    ('nuscenes'), one MCAP file per scene `root/mcap/scene-NNNN.mcap` ('mcap'), and
-    `root/splits.json` (the deterministic split by scene: last 20 % of scenes = val).
+    ('nuscenes'), one MCAP file per scene `root/mcap/scene-NNNN.mcap` ('mcap'), one Waymo
+    v2 context per scene `root/{training,validation}/<component>/scene-NNNN.parquet`
+    ('waymo', `waymo.SceneWaymoWriter`: the same JPEGs of five cameras, CAM_BACK
+    dropped), and `root/splits.json` (the deterministic split by scene: last 20 % of
+    scenes = val; the Waymo split folders follow it). `root/synthetic_world.json`, written
+    last, records the seed, the world settings and the formats.
 
     Args:
       workers: processes rendering scenes in parallel (default: min(scenes, CPUs), or 1
@@ -1076,11 +1098,9 @@ def generate_synthetic(
       progress: called with (scenes done, scenes total) after each scene.
     """
     formats = tuple(formats)
-    unknown = set(formats) - {"nuscenes", "mcap"}
+    unknown = set(formats) - set(FORMATS)
     if unknown or not formats:
-        raise ValueError(
-            f"formats must be a non-empty subset of ('nuscenes', 'mcap'), got {formats}"
-        )
+        raise ValueError(f"formats must be a non-empty subset of {FORMATS}, got {formats}")
     if num_scenes < 1 or samples_per_scene < 1:
         raise ValueError(
             "need num_scenes >= 1 and samples_per_scene >= 1, "
@@ -1094,13 +1114,30 @@ def generate_synthetic(
             "nuScenes tables hold only pinhole intrinsics: write distorted cameras "
             "(config.distortion_model) with formats=('mcap',)"
         )
+    if "waymo" in formats and config.distortion_model.lower() not in (
+        "pinhole",
+        "",
+        "none",
+        "plumb_bob",
+    ):
+        raise ValueError(
+            "Waymo v2 calibrations hold the plumb_bob model only: write "
+            f"config.distortion_model={config.distortion_model!r} without 'waymo'"
+        )
     start = time.perf_counter()
     os.makedirs(root, exist_ok=True)
     rig = poses.nuscenes_like_rig(scale)
     rig["D"] = np.asarray(config.distortion, np.float64)
     rig["model"] = config.distortion_model
     rays = camera_rays(rig)
-    jobs = [(root, seed, i, config, formats, rays) for i in range(num_scenes)]
+    # The split is by scene name alone, so the Waymo contexts can go to their split folder
+    # as they are written.
+    names = [scene_name(i) for i in range(num_scenes)]
+    val = set(deterministic_split(names)["val"])
+    jobs = [
+        (root, seed, i, config, formats, rays, "val" if names[i] in val else "train")
+        for i in range(num_scenes)
+    ]
     if workers is None:
         # Starting a process (and importing JAX in it) costs seconds: small sets run inline.
         small = num_scenes * samples_per_scene * scale**2 < 4.0
@@ -1139,7 +1176,8 @@ def generate_synthetic(
         json.dump({SYNTHETIC_VERSION: split, "mcap": split}, f, indent=1)
     # What rebuilds the world (for BEV segmentation ground truth of any frame).
     with open(os.path.join(root, WORLD_FILE), "w") as f:
-        json.dump({"seed": seed, "num_scenes": num_scenes, "config": dataclasses.asdict(config)}, f)
+        world = {"seed": seed, "num_scenes": num_scenes, "config": dataclasses.asdict(config)}
+        json.dump({**world, "formats": list(formats)}, f)
     return {
         "root": root,
         "scenes": num_scenes,

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 from collections.abc import Sequence
 
@@ -881,3 +882,151 @@ class WaymoContextWriter:
                     ),
                 },
             )
+
+
+# ------------------------------------------------------------------ the synthetic world
+# The synthetic rig's camera behind each Waymo camera. CAM_BACK has no Waymo counterpart
+# and is dropped; the back-side cameras (+-110 deg) stand in for SIDE_LEFT / SIDE_RIGHT
+# (+-90 deg in the real rig).
+SYNTHETIC_CAMERAS = {
+    "FRONT": "CAM_FRONT",
+    "FRONT_LEFT": "CAM_FRONT_LEFT",
+    "FRONT_RIGHT": "CAM_FRONT_RIGHT",
+    "SIDE_LEFT": "CAM_BACK_LEFT",
+    "SIDE_RIGHT": "CAM_BACK_RIGHT",
+}
+# SPEC 6 class -> box.BoxType. Waymo labels no cones or barriers: those are not written.
+# Every bicycle and motorcycle is a cyclist (Waymo's are ridden; the synthetic world's
+# parked ones are written as cyclists too).
+TYPE_SIGN = 3
+CLASS_TO_TYPE = {
+    "car": TYPE_VEHICLE,
+    "truck": TYPE_VEHICLE,
+    "bus": TYPE_VEHICLE,
+    "trailer": TYPE_VEHICLE,
+    "construction_vehicle": TYPE_VEHICLE,
+    "pedestrian": TYPE_PEDESTRIAN,
+    "bicycle": TYPE_CYCLIST,
+    "motorcycle": TYPE_CYCLIST,
+}
+SYNTHETIC_VELOCITY_DT = 0.05  # s, half the central difference of the world's poses
+
+
+class SceneWaymoWriter:
+    """Writes one synthetic scene (`bevjax.data.synthetic.Scene`) as a Waymo v2 context
+    named after the scene, keyframe by keyframe (`write_sample`, then `close`).
+
+    - cameras: `SYNTHETIC_CAMERAS` (five of the six; CAM_BACK dropped); intrinsics as
+      they are, extrinsic = the rig's camera -> ego turned to Waymo's camera axes
+      (x forward, y left, z up); pinhole or plumb_bob distortion (Waymo's model).
+    - vehicle frame = the synthetic ego frame (rear axle on the ground, x forward, z up,
+      the vehicle frame's convention too); the vehicle pose is the ego pose at the
+      keyframe (LiDAR) time. The cameras fire a few ms off it (`CAMERA_TIME_OFFSETS`);
+      camera_image's pose column holds the ego pose at each image's time, but the
+      calibration is static, so lidar2img from the Waymo files ignores that motion (as
+      `WaymoSource` does on the real data).
+    - frames: the 2 Hz keyframes as consecutive frames at their own times (Waymo is
+      10 Hz, so train on them with frame_interval 1).
+    - boxes: every annotated object of `CLASS_TO_TYPE` (cones and barriers skipped) in
+      the vehicle frame, speed = the world's velocity (central difference of the
+      object's poses) in the vehicle axes, num_lidar_points_in_box = the world's point
+      stand-in, difficulty 1 (the reader makes <= 5 points LEVEL_2); projected_lidar_box
+      rows for the cameras where the rendering shows a pixel of the object, with the
+      image box of its projected corners.
+    - images: the JPEG bytes given, not re-encoded.
+    """
+
+    def __init__(self, root: str, split: str, scene):
+        rig = scene.rig
+        model = str(rig.get("model") or "pinhole").lower()
+        if model in ("pinhole", "none", ""):
+            D = np.zeros(5)
+        elif model == "plumb_bob":
+            D = np.ravel(np.asarray(rig.get("D", ()), np.float64))
+        else:
+            raise ValueError(
+                f"Waymo v2 calibration holds the plumb_bob model only, the synthetic rig is "
+                f"{model!r}: write it with formats without 'waymo'"
+            )
+        names = list(rig["names"])
+        self.rig_index = [names.index(SYNTHETIC_CAMERAS[c]) for c in WAYMO_CAMERAS]
+        self.scene = scene
+        self.hw = tuple(int(v) for v in rig["image_hw"])
+        cameras = [
+            WaymoCamera(
+                camera_id=CAMERA_IDS[name],
+                K=rig["K"][i],
+                extrinsic=rig["cam2ego"][i] @ WAYMO_TO_PINHOLE,  # Waymo axes -> ego
+                hw=self.hw,
+                distortion=D,
+            )
+            for name, i in zip(WAYMO_CAMERAS, self.rig_index, strict=True)
+        ]
+        self.ego2img = camera_lidar2img(
+            np.stack([c.K for c in cameras]), np.stack([c.extrinsic for c in cameras])
+        )
+        self.writer = WaymoContextWriter(root, split, scene.name, cameras)
+
+    def write_sample(self, k: int, rendered, jpegs: Sequence[bytes]) -> None:
+        """Keyframe `k`: a `synthetic.RenderedSample` and its six JPEGs (rig order)."""
+        scene = self.scene
+        ego2global = np.asarray(rendered.lidar_ego2global, np.float64)
+        global2ego = poses.invert_transform(ego2global)
+        names = [CLASS_NAMES[int(label)] for label in rendered.label]
+        keep = np.asarray([n in CLASS_TO_TYPE for n in names], bool)
+        rows = np.flatnonzero(keep)
+        instance = np.asarray(rendered.instance)[rows]
+        center = rendered.translation[rows] @ global2ego[:3, :3].T + global2ego[:3, 3]
+        ego_yaw = math.atan2(ego2global[1, 0], ego2global[0, 0])
+        heading = np.angle(np.exp(1j * (rendered.yaw[rows] - ego_yaw)))
+        # The world's velocity of each object at the keyframe, in the vehicle axes.
+        t = float(scene.sample_times[k])
+        dt = SYNTHETIC_VELOCITY_DT
+        ahead = scene.objects.poses(scene.road, t + dt)[0][instance]
+        behind = scene.objects.poses(scene.road, t - dt)[0][instance]
+        velocity = (ahead - behind)[:, :2] / (2 * dt)
+        speed = velocity @ global2ego[:2, :2].T
+        wlh = rendered.size_wlh[rows]
+        size_lwh = wlh[:, [1, 0, 2]]
+        visible = np.asarray(rendered.camera_visible_px)[rows][:, self.rig_index]  # [M, 5]
+        boxes9 = boxes_from_columns(center, size_lwh, heading, speed)
+        cameras, camera_boxes = [], []
+        for m in range(len(rows)):
+            order = [c for c in np.argsort(-visible[m], kind="stable") if visible[m, c] > 0]
+            cameras.append([CAMERA_IDS[WAYMO_CAMERAS[c]] for c in order])
+            camera_boxes.append([self._image_box(boxes9[m], c) for c in order])
+        boxes = WaymoBoxes(
+            object_ids=[str(int(i)) for i in instance],
+            types=np.asarray([CLASS_TO_TYPE[names[r]] for r in rows], np.int64),
+            center=center,
+            size_lwh=size_lwh,
+            heading=heading,
+            num_points=np.asarray(rendered.num_lidar_pts)[rows],
+            speed=speed,
+            cameras=cameras,
+            camera_boxes=camera_boxes,
+        )
+        self.writer.add_frame(
+            rendered.lidar_time_us,
+            ego2global,
+            [jpegs[i] for i in self.rig_index],
+            boxes,
+            image_poses=np.asarray(rendered.camera_ego2global)[self.rig_index],
+        )
+
+    def _image_box(self, box: np.ndarray, camera: int) -> tuple[float, float, float, float]:
+        """(centre u, centre v, width, height) px of the box corners in front of `camera`,
+        clipped to the image (pinhole projection)."""
+        corners = poses.box_corners(box[None, :7])[0]
+        cam = np.concatenate([corners, np.ones((8, 1))], 1) @ self.ego2img[camera].T
+        front = cam[:, 2] > 1e-3
+        if not front.any():
+            return (math.nan,) * 4
+        uv = cam[front, :2] / cam[front, 2:3]
+        h, w = self.hw
+        lo = np.clip(uv.min(0), [0, 0], [w, h])
+        hi = np.clip(uv.max(0), [0, 0], [w, h])
+        return (*(0.5 * (lo + hi)).tolist(), *(hi - lo).tolist())
+
+    def close(self) -> None:
+        self.writer.close()
