@@ -373,3 +373,121 @@ def test_waymo_metrics_levels_heading_and_nds_dagger():
     # One true positive of two GT: AP = 1 x 1/2; weighted by heading accuracy 1/2:
     # precision 1/2 at recall 1/4.
     assert out["L2/AP@0.7"] == pytest.approx(0.5) and out["L2/APH@0.7"] == pytest.approx(0.125)
+
+
+# ------------------------------------------------------------- the synthetic world
+# Synthetic classes written as Waymo vehicles (SPEC 6 indices of car .. trailer).
+SYNTHETIC_VEHICLES = (0, 1, 2, 3, 4)
+
+
+@pytest.fixture(scope="module")
+def synthetic_waymo_root(tmp_path_factory) -> str:
+    """Two synthetic scenes of three keyframes written as nuScenes tables and as Waymo
+    contexts from the same renders (scene-0000 train, scene-0001 val)."""
+    from bevjax.data import synthetic
+
+    root = str(tmp_path_factory.mktemp("synthetic_waymo"))
+    synthetic.generate_synthetic(
+        root, num_scenes=2, samples_per_scene=3, scale=0.1, seed=4, workers=1,
+        formats=("nuscenes", "waymo"),
+    )  # fmt: skip
+    return root
+
+
+def _order(boxes: np.ndarray) -> np.ndarray:
+    """Indices sorting boxes by x, then y (the two readers list them differently)."""
+    return np.lexsort((boxes[:, 1], boxes[:, 0]))
+
+
+def test_synthetic_waymo_export_agrees_with_the_nuscenes_export(synthetic_waymo_root):
+    """The same renders through both readers, BEV frame = the ego frame: the images of
+    the five shared cameras are identical (the same JPEG bytes), bev2global is equal, and
+    lidar2img agrees once the nuScenes one's camera-time ego motion is put in: nuScenes
+    projects through the ego pose at each camera's trigger time, Waymo's static
+    calibration through the keyframe's (the images' own poses are camera_image's pose
+    column). Boxes: the vehicle classes are the Waymo vehicles, equal in position, size
+    and yaw; velocities agree only roughly, as nuScenes' is the devkit's difference of the
+    annotations 0.5 s apart (one-sided at the ends) and Waymo's the world's at the frame."""
+    from bevjax.data.nuscenes import NuScenesSource
+    from bevjax.data.synthetic import SYNTHETIC_VERSION
+
+    root = synthetic_waymo_root
+    rig_cameras = [W.SYNTHETIC_CAMERAS[c] for c in W.WAYMO_CAMERAS]
+    for split, context in (("train", "scene-0000"), ("val", "scene-0001")):
+        nus = NuScenesSource(root, SYNTHETIC_VERSION, split, bev_frame="ego")
+        way = W.WaymoSource(root, split, visible_only=False, classes="all", undistort=False)
+        assert len(nus) == len(way) == 3
+        assert way.sample_tokens[0].startswith(f"{context}:")
+        image_path = W.component_path(root, W.SPLIT_DIRS[split], "camera_image", context)
+        table = pq.read_table(image_path)
+        image_pose = {
+            (t, c): np.asarray(p).reshape(4, 4)
+            for t, c, p in zip(
+                table.column(W.KEY_TIME).to_pylist(),
+                table.column(W.KEY_CAMERA).to_pylist(),
+                table.column("[CameraImageComponent].pose.transform").to_pylist(),
+                strict=True,
+            )
+        }
+        rig = [nus.cameras.index(c) for c in rig_cameras]
+        for i in range(3):
+            a, b = nus[i], way[i]
+            np.testing.assert_allclose(
+                b["timestamp"], a["timestamp"] - nus[0]["timestamp"], atol=1e-6
+            )  # s: nuScenes times are absolute float64 seconds
+            np.testing.assert_allclose(b["bev2global"], a["bev2global"], atol=1e-9)
+            assert np.array_equal(b["images"], a["images"][rig])
+            t = int(b["sample_token"].split(":")[1])
+            for c, r in enumerate(rig):
+                cam_pose = image_pose[(t, W.CAMERA_IDS[W.WAYMO_CAMERAS[c]])]
+                moved = b["lidar2img"][c].astype(np.float64) @ (
+                    np.linalg.inv(cam_pose) @ b["bev2global"]
+                )
+                np.testing.assert_allclose(moved, a["lidar2img"][r], rtol=1e-5, atol=1e-3)
+            # Boxes of the vehicle classes: Waymo vehicles (label 0, 'car').
+            vehicles = np.isin(a["gt_labels"], SYNTHETIC_VEHICLES)
+            mine, vehicles = b["gt_labels"] == 0, np.isin(a["gt_labels"], SYNTHETIC_VEHICLES)
+            order_b, order_a = _order(b["gt_boxes"][mine]), _order(a["gt_boxes"][vehicles])
+            ours, theirs = b["gt_boxes"][mine][order_b], a["gt_boxes"][vehicles][order_a]
+            assert len(ours) == len(theirs) > 0
+            np.testing.assert_allclose(ours[:, :6], theirs[:, :6], atol=1e-4)
+            yaw_diff = np.angle(np.exp(1j * (ours[:, 6] - theirs[:, 6])))
+            np.testing.assert_allclose(yaw_diff, 0.0, atol=1e-5)
+            finite = np.isfinite(theirs[:, 7])
+            assert finite.any() and np.all(np.isfinite(ours[:, 7:9]))
+            np.testing.assert_allclose(ours[finite, 7:9], theirs[finite, 7:9], atol=1.0)
+            # LiDAR points: the same stand-in (nuScenes' count adds up to 3 radar points).
+            pts_b, pts_a = b["gt_num_pts"][mine][order_b], a["gt_num_pts"][vehicles][order_a]
+            assert np.all((pts_b <= pts_a) & (pts_a <= pts_b + 3) & ((pts_a == 0) == (pts_b == 0)))
+            # Pedestrians stay pedestrians; bicycles and motorcycles are cyclists.
+            assert np.sum(b["gt_labels"] == 8) == np.sum(a["gt_labels"] == 8)
+            assert np.sum(b["gt_labels"] == 7) == np.sum(np.isin(a["gt_labels"], (6, 7)))
+
+
+def test_synthetic_waymo_visibility_and_the_paper_filter(synthetic_waymo_root):
+    """Boxes no Waymo camera sees are dropped (the paper's filter): every kept box has
+    LiDAR points and is seen by 1..5 cameras; boxes without points are all dropped."""
+    everything = W.WaymoSource(synthetic_waymo_root, None, visible_only=False, undistort=False)
+    seen = W.WaymoSource(synthetic_waymo_root, None, undistort=False)
+    dropped = 0
+    for i in range(len(seen)):
+        a, b = everything.annotations(i), seen.annotations(i)
+        assert np.all(b["gt_num_pts"] > 0) and np.all(
+            (b["gt_num_cams"] >= 1) & (b["gt_num_cams"] <= 5)
+        )
+        assert np.sum(a["gt_num_cams"] > 0) == len(b["gt_boxes"])
+        assert np.all(a["gt_num_cams"][a["gt_num_pts"] == 0] == 0)
+        dropped += len(a["gt_boxes"]) - len(b["gt_boxes"])
+    assert dropped > 0
+    # The image boxes of projected_lidar_box lie inside the 160 x 90 images.
+    path = W.component_path(synthetic_waymo_root, "training", "projected_lidar_box", "scene-0000")
+    table = pq.read_table(path)
+    cu, cv, su, sv = (
+        table.column(f"[ProjectedLiDARBoxComponent].box.{k}").to_numpy()
+        for k in ("center.x", "center.y", "size.x", "size.y")
+    )
+    # An object seen at the image border may project just outside from the keyframe's
+    # pose (the camera fired a few ms off it): zero width, then.
+    assert table.num_rows > 0 and np.all((su >= 0) & (sv >= 0)) and np.mean(su * sv > 0) > 0.9
+    assert np.all((cu - su / 2 >= 0) & (cu + su / 2 <= 160))
+    assert np.all((cv - sv / 2 >= 0) & (cv + sv / 2 <= 90))

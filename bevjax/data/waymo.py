@@ -909,6 +909,10 @@ CLASS_TO_TYPE = {
     "bicycle": TYPE_CYCLIST,
     "motorcycle": TYPE_CYCLIST,
 }
+# The 12 edges of `poses.box_corners` (bottom 0-3, top 4-7, corner k + 4 above k).
+_BOX_EDGES = (*((k, (k + 1) % 4) for k in range(4)),
+              *((k + 4, (k + 1) % 4 + 4) for k in range(4)),
+              *((k, k + 4) for k in range(4)))  # fmt: skip
 SYNTHETIC_VELOCITY_DT = 0.05  # s, half the central difference of the world's poses
 
 
@@ -1015,14 +1019,21 @@ class SceneWaymoWriter:
         )
 
     def _image_box(self, box: np.ndarray, camera: int) -> tuple[float, float, float, float]:
-        """(centre u, centre v, width, height) px of the box corners in front of `camera`,
-        clipped to the image (pinhole projection)."""
+        """(centre u, centre v, width, height) px of the box's image extent in `camera`:
+        its corners in front of the camera and the points where its edges cross the near
+        plane, projected (pinhole) and clipped to the image."""
         corners = poses.box_corners(box[None, :7])[0]
         cam = np.concatenate([corners, np.ones((8, 1))], 1) @ self.ego2img[camera].T
-        front = cam[:, 2] > 1e-3
-        if not front.any():
+        near = 1e-2  # m; the depth of the projection's third row
+        points = [cam[k] for k in range(8) if cam[k, 2] > near]
+        for a, b in _BOX_EDGES:
+            if (cam[a, 2] > near) != (cam[b, 2] > near):
+                t = (near - cam[a, 2]) / (cam[b, 2] - cam[a, 2])
+                points.append(cam[a] + t * (cam[b] - cam[a]))
+        if not points:
             return (math.nan,) * 4
-        uv = cam[front, :2] / cam[front, 2:3]
+        points = np.stack(points)
+        uv = points[:, :2] / points[:, 2:3]
         h, w = self.hw
         lo = np.clip(uv.min(0), [0, 0], [w, h])
         hi = np.clip(uv.max(0), [0, 0], [w, h])
