@@ -34,6 +34,7 @@ __all__ = [
     "CLASS_NAMES",
     "DataFormatError",
     "generate_synthetic",
+    "generates_synthetic",
     "make_source",
 ]
 
@@ -54,6 +55,51 @@ def _synthetic_ready(root: str) -> bool:
     return os.path.isfile(os.path.join(root, SYNTHETIC_VERSION, "scene.json"))
 
 
+def generates_synthetic(config: ml_collections.ConfigDict) -> bool:
+    """Whether `make_source(config, ...)` generates a synthetic world when it is missing:
+    source 'synthetic', or 'waymo' with `data.waymo.synthetic` (the world's Waymo export)."""
+    data = config.data
+    if data.source == "synthetic":
+        return True
+    return data.source == "waymo" and bool(data.get("waymo", {}).get("synthetic", False))
+
+
+def _synthetic_waymo_root(data: ml_collections.ConfigDict) -> str:
+    """The root of a synthetic world with its Waymo export (`data.waymo.synthetic`):
+    generated with `data.synthetic.*` when missing (an empty root: a directory under
+    ~/.cache/bevjax named after those settings). A world there without the export is
+    refused (regenerating it would rewrite another run's data)."""
+    from bevjax.data.synthetic import WORLD_FILE
+
+    syn = data.synthetic
+    formats = tuple(syn.formats)
+    if "waymo" not in formats:
+        raise ValueError(
+            "config.data.waymo.synthetic reads the synthetic world's Waymo export: "
+            f"config.data.synthetic.formats must include 'waymo', got {formats}"
+        )
+    root = data.root or os.path.join(
+        os.path.expanduser("~/.cache/bevjax"),
+        f"synthetic_waymo_seed{syn.seed}_{syn.num_scenes}x{syn.samples_per_scene}_scale{syn.scale}",
+    )
+    world = os.path.join(root, WORLD_FILE)
+    if os.path.isfile(world):  # written last: the world is complete
+        from bevjax.data.common import read_json
+
+        written = read_json(world, dict, "the synthetic world's settings").get("formats", [])
+        if "waymo" not in written:
+            raise DataFormatError(
+                f"{world}: this synthetic world was written without the Waymo export "
+                f"(formats {written or 'nuscenes, mcap'}); set config.data.root to another "
+                "directory (it is generated there) or delete this one"
+            )
+        return root
+    generate_synthetic(
+        root, syn.num_scenes, syn.samples_per_scene, syn.scale, syn.seed, formats=formats
+    )
+    return root
+
+
 def make_source(config: ml_collections.ConfigDict, split: str | None):
     """The frame source of `config.data` for `split` ('train', 'val', ... or None = all).
 
@@ -65,7 +111,9 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
     selects files by scene name through `root/splits.json` when it exists.
     'waymo': `waymo.WaymoSource` over the v2 Parquet files under `root/<split folder>/`,
     with `config.data.waymo.*` (`config.waymo_config` sets the paper's: every
-    `frame_interval`-th frame of the training split, vehicles, boxes seen by a camera).
+    `frame_interval`-th frame of the training split, vehicles, boxes seen by a camera);
+    with `config.data.waymo.synthetic` the root is a synthetic world's Waymo export,
+    generated as for 'synthetic' when missing (`data.synthetic.formats` with 'waymo').
     With `config.model.seg_head` the synthetic frames also carry `gt_seg [5, H, W]` BEV
     masks on the model's grid (`synthetic.SegmentationSource`), and so do the nuScenes
     frames, from the map expansion under `config.data.map_root` (default root); MCAP
@@ -88,7 +136,7 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
             os.path.expanduser("~/.cache/bevjax"),
             f"synthetic_seed{syn.seed}_{syn.num_scenes}x{syn.samples_per_scene}_scale{syn.scale}",
         )
-    if not root:
+    if not root and not generates_synthetic(config):
         raise ValueError("config.data.root is empty: set it to the dataset directory")
     if kind == "synthetic":
         from bevjax.data.nuscenes import NuScenesSource
@@ -135,6 +183,8 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
         from bevjax.data.waymo import WAYMO_CAMERAS, WaymoSource
 
         wcfg = data.get("waymo", ml_collections.ConfigDict())
+        if wcfg.get("synthetic", False):
+            root = _synthetic_waymo_root(data)
         training = split in ("train", "training")
         interval = wcfg.get("frame_interval", 1) if training else wcfg.get("eval_frame_interval", 1)
         return WaymoSource(

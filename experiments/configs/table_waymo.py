@@ -12,13 +12,27 @@ are other methods. `bevjax.config.waymo_config` builds the setting: BEVFormer ba
 native 1280 x 1920 images (the paper gives no size; the reference Waymo config pads the
 native images).
 
-There is no synthetic scale for this table: the synthetic world is nuScenes-like (six
-cameras round the car, ten classes, 2 Hz keyframes), so it has neither Waymo's camera
-rig nor its files; the rows need the real data (`--set data.root=...`, the v2 Parquet
-release, layout in `bevjax.data.waymo`). What runs without it: the options `nano`
-scales the model down to a CPU, `smoke` shrinks it for the tests (which write a tiny
-Waymo-format dataset), `tiny` / `small` pick those presets, `static` drops the
-history; `root=DIR` sets data.root.
+On the synthetic world (option `synthetic`, CPU budget):
+
+  python -m experiments.sweep --table experiments/configs/table_waymo.py \
+      --options synthetic --set train.steps=1000 --workdir runs/table_waymo_synthetic
+
+reads the synthetic world's Waymo export (`generate_synthetic(formats=('waymo',))`,
+`bevjax.data.waymo.SceneWaymoWriter`), generated at data/synthetic_waymo on first use
+as the nuScenes-format world is (`data.make_source`): the same reader, setting and
+metrics as the real rows, on five of the rig's six cameras (CAM_BACK has no Waymo
+counterpart) and 2 Hz keyframes taken as consecutive frames (frame_interval 1 for
+training too: every 5th would leave 6 frames a scene). The world annotates objects up to
+60 m from the ego, so the paper's range is scaled by 0.8 to x [-28, 60] m, y [-60, 60] m
+(ego at column 14, row 30 of a 60 x 44 BEV of 2 m cells); the model is nano-sized as the
+`nano` option's, with 100 queries (a synthetic frame has about 20 vehicles) and two-frame
+clips of consecutive keyframes as the synthetic nano. `synthetic,smoke` shrinks model and
+world for the tests.
+
+Other options: `nano` scales the model down to a CPU on the real data, `smoke` shrinks
+it for the tests (which write a tiny Waymo-format dataset), `tiny` / `small` pick those
+presets, `static` drops the history; `root=DIR` sets data.root (also with `synthetic`:
+where the world is generated).
 
 experiments.sweep prints NDS and mAP of its table (the nuScenes 10-class means, where
 nine classes are empty); the paper's columns are the `waymo/...` keys of WORKDIR/table.json
@@ -53,7 +67,17 @@ PAPER = {
     },
 }
 CAPTION = "Table 2: Waymo val, vehicles (Waymo APH L1 / L2 at IoU 0.5 / 0.7; nuScenes metrics)"
-OPTIONS = ("tiny", "small", "base", "nano", "smoke", "static")
+OPTIONS = ("tiny", "small", "base", "nano", "smoke", "static", "synthetic")
+# The paper's range (config.WAYMO_PC_RANGE) times 0.8 in x and y: 60 m forward and to
+# the sides, the synthetic world's annotation range; 2 m cells on a 60 x 44 BEV.
+SYNTHETIC_RANGE_SCALE = 0.8
+SYNTHETIC_BEV_HW = (60, 44)
+
+
+def _scaled(values, scale: float) -> tuple[float, ...]:
+    """x and y bounds of a (x0, y0, z0, x1, y1, z1) range times `scale`; z kept."""
+    x0, y0, z0, x1, y1, z1 = values
+    return (x0 * scale, y0 * scale, z0, x1 * scale, y1 * scale, z1)
 
 
 def get_config(arg: str = "5cam") -> ml_collections.ConfigDict:
@@ -63,8 +87,11 @@ def get_config(arg: str = "5cam") -> ml_collections.ConfigDict:
     presets = [p for p in ("tiny", "small", "base") if p in options] or ["base"]
     if len(presets) > 1:
         raise ValueError(f"table_waymo.py: name one preset of tiny, small, base, got {presets}")
-    flags = ["local"] if "nano" in options else []
-    flags += ["smoke"] if ("smoke" in options or "nano" in options) else []
+    if "synthetic" in options and "nano" in options:
+        raise ValueError("table_waymo.py: synthetic has its own model size; drop nano")
+    small_model = bool({"nano", "synthetic"} & options)
+    flags = ["local"] if small_model else []
+    flags += ["smoke"] if ("smoke" in options or small_model) else []
     flags += ["front"] if row == "front" else []
     flags += ["static"] if "static" in options else []
     config = config_lib.waymo_config(presets[0], flags)
@@ -76,6 +103,40 @@ def get_config(arg: str = "5cam") -> ml_collections.ConfigDict:
         config.data.waymo.frame_interval = config_lib.WAYMO_FRAME_INTERVAL
         config.train.steps, config.train.warmup_steps = 2000, 50
         config.train.checkpoint_every, config.train.log_every = 500, 10
+    if "synthetic" in options:
+        _synthetic(config, smoke="smoke" in options)
     if "root" in values:
         config.data.root = values["root"]
     return config
+
+
+def _synthetic(config: ml_collections.ConfigDict, smoke: bool) -> None:
+    """The rows on the synthetic world's Waymo export (see the module docstring)."""
+    m, d, t = config.model, config.data, config.train
+    m.pc_range = _scaled(config_lib.WAYMO_PC_RANGE, SYNTHETIC_RANGE_SCALE)
+    m.post_center_range = _scaled(config_lib.WAYMO_POST_CENTER_RANGE, SYNTHETIC_RANGE_SCALE)
+    d.waymo.synthetic = True
+    d.waymo.frame_interval = d.waymo.eval_frame_interval = 1  # 2 Hz keyframes
+    d.synthetic.seed = 0
+    d.synthetic.formats = ("waymo",)
+    d.resize_hw = None  # the world is rendered at the model's size
+    if smoke:  # 2 + 1 scenes of 5 keyframes, 96 x 54 images: for the tests
+        d.synthetic.num_scenes, d.synthetic.samples_per_scene = 3, 5
+        d.synthetic.scale = 0.06
+        m.image_hw, m.image_valid_hw = (64, 96), (54, 96)
+        d.image_hw = m.image_hw
+        d.root = "data/synthetic_waymo_smoke"
+        return
+    d.synthetic.num_scenes, d.synthetic.samples_per_scene = 10, 30  # 8 train + 2 val
+    d.synthetic.scale = config_lib.SYNTHETIC_NANO_SCALE  # 224 x 126 images
+    m.image_hw, m.image_valid_hw = (128, 224), (126, 224)
+    d.image_hw = m.image_hw
+    d.root = "data/synthetic_waymo"
+    m.bev_hw = SYNTHETIC_BEV_HW
+    m.embed_dims, m.ffn_dims = 64, 128  # the nano option's
+    m.num_queries = m.max_detections = 100
+    d.max_gt = 64
+    # Two-frame clips, the history the previous keyframe (0.5 s), as the synthetic nano.
+    t.clip_length, d.clip_window = 2, 1
+    t.steps, t.warmup_steps = 1000, 50
+    t.checkpoint_every, t.log_every = 200, 10
