@@ -491,3 +491,45 @@ def test_synthetic_waymo_visibility_and_the_paper_filter(synthetic_waymo_root):
     assert table.num_rows > 0 and np.all((su >= 0) & (sv >= 0)) and np.mean(su * sv > 0) > 0.9
     assert np.all((cu - su / 2 >= 0) & (cu + su / 2 <= 160))
     assert np.all((cv - sv / 2 >= 0) & (cv + sv / 2 <= 90))
+
+
+def test_table_waymo_synthetic_rows_build_and_read_the_export(synthetic_waymo_root, tmp_path):
+    """The sweep's `--options synthetic` rows: the paper's Waymo setting on the synthetic
+    world's Waymo export (range x0.8, 2 m cells, every keyframe), the world's renders
+    fitting the model's input; make_source reads an existing export without regenerating
+    and refuses a world written without it."""
+    from experiments import sweep
+
+    table = sweep.load_table(os.path.join(REPO, "experiments", "configs", "table_waymo.py"))
+    for row in table.ROWS:
+        config = sweep.row_config(table, row, ["synthetic"], {"train.steps": 2})
+        config_lib.validate(config)
+        m, d = config.model, config.data
+        assert d.source == "waymo" and d.waymo.synthetic and d.synthetic.formats == ("waymo",)
+        assert d.root == "data/synthetic_waymo" and d.waymo.frame_interval == 1
+        assert m.pc_range == (-28.0, -60.0, -2.0, 60.0, 60.0, 4.0) and m.bev_hw == (60, 44)
+        assert (60 - -28) / 44 == (60 - -60) / 60 == 2.0 and (28 / 2, 60 / 2) == (14, 30)
+        assert m.num_cams == (5 if row == "5cam" else 1) and m.num_classes == 1
+        assert config.eval.waymo_metrics and config.train.steps == 2
+        rendered = tuple(round(v * d.synthetic.scale) for v in (900, 1600))
+        assert rendered == tuple(m.image_valid_hw) and d.resize_hw is None
+    for arg in ("front,synthetic,smoke", "5cam,synthetic,static"):
+        config_lib.validate(table.get_config(arg))
+    with pytest.raises(ValueError, match="drop nano"):
+        table.get_config("5cam,synthetic,nano")
+    # The real rows are the paper's setting, untouched by the option.
+    assert table.get_config("5cam").to_dict() == config_lib.waymo_config("base").to_dict()
+
+    config = table.get_config(f"5cam,synthetic,root={synthetic_waymo_root}")
+    source = make_source(config, "train")
+    assert len(source) == 3 and source.sample_tokens[0].startswith("scene-0000:")
+    assert len(make_source(config, "val")) == 3
+    other = tmp_path / "nuscenes_only"
+    other.mkdir()
+    (other / "synthetic_world.json").write_text(json.dumps({"seed": 0, "formats": ["nuscenes"]}))
+    config.data.root = str(other)
+    with pytest.raises(DataFormatError, match="synthetic_world.json: .* without the Waymo export"):
+        make_source(config, "train")
+    config.data.synthetic.formats = ("nuscenes",)
+    with pytest.raises(ValueError, match="formats must include 'waymo'"):
+        make_source(config, "train")
