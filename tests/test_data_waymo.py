@@ -533,3 +533,27 @@ def test_table_waymo_synthetic_rows_build_and_read_the_export(synthetic_waymo_ro
     config.data.synthetic.formats = ("nuscenes",)
     with pytest.raises(ValueError, match="formats must include 'waymo'"):
         make_source(config, "train")
+
+
+def test_synthetic_waymo_world_generated_by_the_loop_feeds_the_model(tmp_path):
+    """`synthetic,smoke` with an empty directory: the loop's input (make_train_iterator)
+    generates the world's Waymo export there and yields clips of the model's shapes; the
+    held-out frames come from the validation contexts with LEVEL_1 / 2 vehicle GT."""
+    from bevjax import evaluate as evaluate_lib
+    from bevjax import loop
+
+    table = __import__("experiments.configs.table_waymo", fromlist=["x"])
+    root = str(tmp_path / "world")
+    config = table.get_config(f"5cam,synthetic,smoke,root={root}")
+    batch = next(loop.make_train_iterator(config))
+    assert sorted(os.listdir(os.path.join(root, "training", "camera_image"))) == [
+        "scene-0000.parquet",
+        "scene-0001.parquet",
+    ]
+    assert batch["images"].shape == (1, 1, 5, 64, 96, 3)
+    assert np.all(batch["images"][..., 54:, :, :] == 0)  # 54 rendered rows, zero padded
+    assert batch["lidar2img"].shape == (1, 1, 5, 4, 4)
+    frames = list(evaluate_lib.eval_frames(config))
+    assert len(frames) == 5 and all(f["sample_token"][0].startswith("scene-0002:") for f in frames)
+    labels = np.concatenate([np.asarray(f["gt_labels"]).ravel() for f in frames])
+    assert np.all(np.isin(labels, (-1, 0))) and np.sum(labels == 0) > 0
