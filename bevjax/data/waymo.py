@@ -39,6 +39,12 @@ Frames (what `WaymoSource[i]` returns), BEV frame = the vehicle frame of that fr
   gt_difficulty (Waymo level 1 / 2: the label's, raised to 2 with <= 5 points, as the
   toolkit).
 
+Writing (the reader's inverse, as mcap_io keeps its writers beside the reader):
+`WaymoContextWriter` writes one context of the components above from `WaymoCamera`
+calibrations and per-frame images, poses and `WaymoBoxes`; `SceneWaymoWriter` writes a
+synthetic scene through it (`generate_synthetic(formats=('waymo',))`: five of the six
+cameras, the ego frame as the vehicle frame, 2 Hz keyframes as consecutive frames).
+
 The paper's setting (`config.waymo_config`): vehicles only, boxes seen by no camera
 removed, every 5th frame of the training contexts. Errors (`DataFormatError`) name the
 file and what was expected: a missing folder or file, a file that is not Parquet, a
