@@ -57,130 +57,56 @@ def world_from_vehicle(k: int) -> np.ndarray:
     return poses.make_transform(_yaw(30.0 + 2.0 * k), np.array([100.0 + 1.5 * k, 50.0, 3.0]))
 
 
-def _transforms(matrices) -> pa.Array:
-    return pa.array([np.asarray(m, np.float64).ravel().tolist() for m in matrices],
-                    pa.list_(pa.float64(), 16))  # fmt: skip
-
-
-def _write(root, split, component, context, columns: dict) -> str:
-    path = os.path.join(root, split, component, f"{context}.parquet")
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    pq.write_table(pa.table(columns), path, row_group_size=4)  # several row groups
-    return path
-
-
 def write_context(root, split, context, frames=3, visibility="projected", distortion=()):
-    """One context of `frames` 10 Hz frames: camera_image, camera_calibration, lidar_box,
-    vehicle_pose, plus projected_lidar_box ('projected') or lidar_camera_synced_box
-    ('synced') or neither ('none': the reader projects). `distortion` = (camera index,
-    k1) pairs."""
+    """One context of `frames` 10 Hz frames through the library's `WaymoContextWriter`:
+    camera_image (row groups of 4 rows, so frames straddle them), camera_calibration,
+    lidar_box, vehicle_pose, plus projected_lidar_box ('projected') or
+    lidar_camera_synced_box ('synced') or neither ('none': the reader projects).
+    `distortion` = (camera index, k1) pairs."""
     times = [T0 + 100_000 * k for k in range(frames)]
-    s = pa.string()
-    n = len(RIG)
-    D = np.zeros((n, 5))
+    D = np.zeros((len(RIG), 5))
     for c, k1 in distortion:
         D[c, 0] = k1
-    cal = {
-        "key.segment_context_name": pa.array([context] * n, s),
-        "key.camera_name": pa.array([c[1] for c in RIG], pa.int8()),
-    }
-    cy = [CY_FRONT if c[4][0] == 64 else CY_SIDE for c in RIG]
-    for name, values in (("f_u", [F] * n), ("f_v", [F] * n), ("c_u", [CX_FRONT] * n),
-                         ("c_v", cy)):  # fmt: skip
-        cal[f"[CameraCalibrationComponent].intrinsic.{name}"] = pa.array(values, pa.float64())
-    for i, name in enumerate(("k1", "k2", "p1", "p2", "k3")):
-        cal[f"[CameraCalibrationComponent].intrinsic.{name}"] = pa.array(D[:, i], pa.float64())
-    cal["[CameraCalibrationComponent].extrinsic.transform"] = _transforms(map(extrinsic, RIG))
-    cal["[CameraCalibrationComponent].width"] = pa.array([c[4][1] for c in RIG], pa.int32())
-    cal["[CameraCalibrationComponent].height"] = pa.array([c[4][0] for c in RIG], pa.int32())
-    cal["[CameraCalibrationComponent].rolling_shutter_direction"] = pa.array([2] * n, pa.int8())
-    _write(root, split, "camera_calibration", context, cal)
-
-    rows = [(t, cam) for t in times for cam in RIG]
-    images = []
-    for k, (_, cam) in enumerate(rows):
-        h, w = cam[4]
-        image = np.zeros((h, w, 3), np.uint8)
-        image[..., 0] = 40 * cam[1]
-        image[..., 1] = np.arange(w, dtype=np.uint8)[None] * 2
-        image[..., 2] = 10 * (k % 7)
-        images.append(cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))[1].tobytes())
-    img = {
-        "key.segment_context_name": pa.array([context] * len(rows), s),
-        "key.frame_timestamp_micros": pa.array([t for t, _ in rows], pa.int64()),
-        "key.camera_name": pa.array([c[1] for _, c in rows], pa.int8()),
-        "[CameraImageComponent].image": pa.array(images, pa.binary()),
-        "[CameraImageComponent].pose.transform": _transforms(
-            [world_from_vehicle(times.index(t)) for t, _ in rows]
-        ),
-        "[CameraImageComponent].velocity.linear_velocity.x":
-            pa.array([15.0] * len(rows), pa.float32()),
-        "[CameraImageComponent].pose_timestamp":
-            pa.array([t * 1e-6 for t, _ in rows], pa.float64()),
-        "[CameraImageComponent].rolling_shutter_params.shutter": pa.array([0.01] * len(rows)),
-    }  # fmt: skip
-    _write(root, split, "camera_image", context, img)
-
-    _write(root, split, "vehicle_pose", context, {
-        "key.segment_context_name": pa.array([context] * frames, s),
-        "key.frame_timestamp_micros": pa.array(times, pa.int64()),
-        "[VehiclePoseComponent].world_from_vehicle.transform": _transforms(
-            [world_from_vehicle(k) for k in range(frames)]
-        ),
-    })  # fmt: skip
-
-    # Every box moves with its speed from frame to frame (0.1 s).
-    entries = [(t, k, b) for k, t in enumerate(times) for b in BOXES]
-    box = {
-        "key.segment_context_name": pa.array([context] * len(entries), s),
-        "key.frame_timestamp_micros": pa.array([t for t, _, _ in entries], pa.int64()),
-        "key.laser_object_id": pa.array([b[0] for _, _, b in entries], s),
-    }
-    for a, axis in enumerate("xyz"):
-        box[f"[LiDARBoxComponent].box.center.{axis}"] = pa.array(
-            [b[2][a] + (0.1 * k * b[5][a] if a < 2 else 0.0) for _, k, b in entries], pa.float64()
+    cameras = [
+        W.WaymoCamera(
+            camera_id=cam[1],
+            K=np.array(
+                [[F, 0, CX_FRONT], [0, F, CY_FRONT if cam[4][0] == 64 else CY_SIDE], [0, 0, 1.0]]
+            ),  # fmt: skip
+            extrinsic=extrinsic(cam),
+            hw=cam[4],
+            distortion=D[i],
         )
-        box[f"[LiDARBoxComponent].box.size.{axis}"] = pa.array(
-            [b[3][a] for _, _, b in entries], pa.float64()
-        )
-    box["[LiDARBoxComponent].box.heading"] = pa.array([b[4] for _, _, b in entries], pa.float64())
-    box["[LiDARBoxComponent].type"] = pa.array([b[1] for _, _, b in entries], pa.int8())
-    points = pa.array([b[6] for _, _, b in entries], pa.int64())
-    box["[LiDARBoxComponent].num_lidar_points_in_box"] = points
-    box["[LiDARBoxComponent].num_top_lidar_points_in_box"] = points
-    for a, axis in enumerate("xyz"):
-        box[f"[LiDARBoxComponent].speed.{axis}"] = pa.array(
-            [b[5][a] if a < 2 else 0.0 for _, _, b in entries], pa.float64()
-        )
-    box["[LiDARBoxComponent].difficulty_level.detection"] = pa.array([1] * len(entries), pa.int8())
-    box["[LiDARBoxComponent].difficulty_level.tracking"] = pa.array([1] * len(entries), pa.int8())
-    _write(root, split, "lidar_box", context, box)
-
+        for i, cam in enumerate(RIG)
+    ]
     seen = {"car_front": [1, 2], "car_sparse": [3, 5], "walker": [1], "sign": [1]}
-    if visibility == "projected":
-        proj = [(t, o, c) for t in times for o, cams in seen.items() for c in cams]
-        _write(root, split, "projected_lidar_box", context, {
-            "key.segment_context_name": pa.array([context] * len(proj), s),
-            "key.frame_timestamp_micros": pa.array([t for t, _, _ in proj], pa.int64()),
-            "key.camera_name": pa.array([c for _, _, c in proj], pa.int8()),
-            "key.laser_object_id": pa.array([o for _, o, _ in proj], s),
-            "[ProjectedLiDARBoxComponent].box.center.x": pa.array([10.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].box.center.y": pa.array([10.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].box.size.x": pa.array([5.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].box.size.y": pa.array([5.0] * len(proj)),
-            "[ProjectedLiDARBoxComponent].type": pa.array([1] * len(proj), pa.int8()),
-        })  # fmt: skip
-    elif visibility == "synced":
-        most = [seen.get(b[0], [0])[0] for _, _, b in entries]
-        _write(root, split, "lidar_camera_synced_box", context, {
-            "key.segment_context_name": pa.array([context] * len(entries), s),
-            "key.frame_timestamp_micros": pa.array([t for t, _, _ in entries], pa.int64()),
-            "key.laser_object_id": pa.array([b[0] for _, _, b in entries], s),
-            "[LiDARCameraSyncedBoxComponent].most_visible_camera_name": pa.array(most, pa.int8()),
-            "[LiDARCameraSyncedBoxComponent].camera_synced_box.heading": pa.array(
-                [b[4] for _, _, b in entries], pa.float64()
-            ),
-        })  # fmt: skip
+    writer = W.WaymoContextWriter(
+        root, split, context, cameras, visibility=visibility, row_group_size=4
+    )
+    for k, t in enumerate(times):
+        images = []
+        for c, cam in enumerate(RIG):
+            h, w = cam[4]
+            image = np.zeros((h, w, 3), np.uint8)
+            image[..., 0] = 40 * cam[1]
+            image[..., 1] = np.arange(w, dtype=np.uint8)[None] * 2
+            image[..., 2] = 10 * ((k * len(RIG) + c) % 7)
+            images.append(cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))[1].tobytes())
+        # Every box moves with its speed from frame to frame (0.1 s).
+        boxes = W.WaymoBoxes(
+            object_ids=[b[0] for b in BOXES],
+            types=np.array([b[1] for b in BOXES]),
+            center=np.array([b[2] for b in BOXES])
+            + 0.1 * k * np.array([(*b[5], 0.0) for b in BOXES]),
+            size_lwh=np.array([b[3] for b in BOXES]),
+            heading=np.array([b[4] for b in BOXES]),
+            num_points=np.array([b[6] for b in BOXES]),
+            speed=np.array([b[5] for b in BOXES]),
+            cameras=[seen.get(b[0], []) for b in BOXES],
+            camera_boxes=[[(10.0, 10.0, 5.0, 5.0)] * len(seen.get(b[0], [])) for b in BOXES],
+        )
+        writer.add_frame(t, world_from_vehicle(k), images, boxes)
+    writer.close()
 
 
 @pytest.fixture(scope="module")
@@ -447,3 +373,187 @@ def test_waymo_metrics_levels_heading_and_nds_dagger():
     # One true positive of two GT: AP = 1 x 1/2; weighted by heading accuracy 1/2:
     # precision 1/2 at recall 1/4.
     assert out["L2/AP@0.7"] == pytest.approx(0.5) and out["L2/APH@0.7"] == pytest.approx(0.125)
+
+
+# ------------------------------------------------------------- the synthetic world
+# Synthetic classes written as Waymo vehicles (SPEC 6 indices of car .. trailer).
+SYNTHETIC_VEHICLES = (0, 1, 2, 3, 4)
+
+
+@pytest.fixture(scope="module")
+def synthetic_waymo_root(tmp_path_factory) -> str:
+    """Two synthetic scenes of three keyframes written as nuScenes tables and as Waymo
+    contexts from the same renders (scene-0000 train, scene-0001 val)."""
+    from bevjax.data import synthetic
+
+    root = str(tmp_path_factory.mktemp("synthetic_waymo"))
+    synthetic.generate_synthetic(
+        root, num_scenes=2, samples_per_scene=3, scale=0.1, seed=4, workers=1,
+        formats=("nuscenes", "waymo"),
+    )  # fmt: skip
+    return root
+
+
+def _order(boxes: np.ndarray) -> np.ndarray:
+    """Indices sorting boxes by x, then y (the two readers list them differently)."""
+    return np.lexsort((boxes[:, 1], boxes[:, 0]))
+
+
+def test_synthetic_waymo_export_agrees_with_the_nuscenes_export(synthetic_waymo_root):
+    """The same renders through both readers, BEV frame = the ego frame: the images of
+    the five shared cameras are identical (the same JPEG bytes), bev2global is equal, and
+    lidar2img agrees once the nuScenes one's camera-time ego motion is put in: nuScenes
+    projects through the ego pose at each camera's trigger time, Waymo's static
+    calibration through the keyframe's (the images' own poses are camera_image's pose
+    column). Boxes: the vehicle classes are the Waymo vehicles, equal in position, size
+    and yaw; velocities agree only roughly, as nuScenes' is the devkit's difference of the
+    annotations 0.5 s apart (one-sided at the ends) and Waymo's the world's at the frame."""
+    from bevjax.data.nuscenes import NuScenesSource
+    from bevjax.data.synthetic import SYNTHETIC_VERSION
+
+    root = synthetic_waymo_root
+    rig_cameras = [W.SYNTHETIC_CAMERAS[c] for c in W.WAYMO_CAMERAS]
+    for split, context in (("train", "scene-0000"), ("val", "scene-0001")):
+        nus = NuScenesSource(root, SYNTHETIC_VERSION, split, bev_frame="ego")
+        way = W.WaymoSource(root, split, visible_only=False, classes="all", undistort=False)
+        assert len(nus) == len(way) == 3
+        assert way.sample_tokens[0].startswith(f"{context}:")
+        image_path = W.component_path(root, W.SPLIT_DIRS[split], "camera_image", context)
+        table = pq.read_table(image_path)
+        image_pose = {
+            (t, c): np.asarray(p).reshape(4, 4)
+            for t, c, p in zip(
+                table.column(W.KEY_TIME).to_pylist(),
+                table.column(W.KEY_CAMERA).to_pylist(),
+                table.column("[CameraImageComponent].pose.transform").to_pylist(),
+                strict=True,
+            )
+        }
+        rig = [nus.cameras.index(c) for c in rig_cameras]
+        for i in range(3):
+            a, b = nus[i], way[i]
+            np.testing.assert_allclose(
+                b["timestamp"], a["timestamp"] - nus[0]["timestamp"], atol=1e-6
+            )  # s: nuScenes times are absolute float64 seconds
+            np.testing.assert_allclose(b["bev2global"], a["bev2global"], atol=1e-9)
+            assert np.array_equal(b["images"], a["images"][rig])
+            t = int(b["sample_token"].split(":")[1])
+            for c, r in enumerate(rig):
+                cam_pose = image_pose[(t, W.CAMERA_IDS[W.WAYMO_CAMERAS[c]])]
+                moved = b["lidar2img"][c].astype(np.float64) @ (
+                    np.linalg.inv(cam_pose) @ b["bev2global"]
+                )
+                np.testing.assert_allclose(moved, a["lidar2img"][r], rtol=1e-5, atol=1e-3)
+            # Boxes of the vehicle classes: Waymo vehicles (label 0, 'car').
+            vehicles = np.isin(a["gt_labels"], SYNTHETIC_VEHICLES)
+            mine, vehicles = b["gt_labels"] == 0, np.isin(a["gt_labels"], SYNTHETIC_VEHICLES)
+            order_b, order_a = _order(b["gt_boxes"][mine]), _order(a["gt_boxes"][vehicles])
+            ours, theirs = b["gt_boxes"][mine][order_b], a["gt_boxes"][vehicles][order_a]
+            assert len(ours) == len(theirs) > 0
+            np.testing.assert_allclose(ours[:, :6], theirs[:, :6], atol=1e-4)
+            yaw_diff = np.angle(np.exp(1j * (ours[:, 6] - theirs[:, 6])))
+            np.testing.assert_allclose(yaw_diff, 0.0, atol=1e-5)
+            finite = np.isfinite(theirs[:, 7])
+            assert finite.any() and np.all(np.isfinite(ours[:, 7:9]))
+            np.testing.assert_allclose(ours[finite, 7:9], theirs[finite, 7:9], atol=1.0)
+            # LiDAR points: the same stand-in (nuScenes' count adds up to 3 radar points).
+            pts_b, pts_a = b["gt_num_pts"][mine][order_b], a["gt_num_pts"][vehicles][order_a]
+            assert np.all((pts_b <= pts_a) & (pts_a <= pts_b + 3) & ((pts_a == 0) == (pts_b == 0)))
+            # Pedestrians stay pedestrians; bicycles and motorcycles are cyclists.
+            assert np.sum(b["gt_labels"] == 8) == np.sum(a["gt_labels"] == 8)
+            assert np.sum(b["gt_labels"] == 7) == np.sum(np.isin(a["gt_labels"], (6, 7)))
+
+
+def test_synthetic_waymo_visibility_and_the_paper_filter(synthetic_waymo_root):
+    """Boxes no Waymo camera sees are dropped (the paper's filter): every kept box has
+    LiDAR points and is seen by 1..5 cameras; boxes without points are all dropped."""
+    everything = W.WaymoSource(synthetic_waymo_root, None, visible_only=False, undistort=False)
+    seen = W.WaymoSource(synthetic_waymo_root, None, undistort=False)
+    dropped = 0
+    for i in range(len(seen)):
+        a, b = everything.annotations(i), seen.annotations(i)
+        assert np.all(b["gt_num_pts"] > 0) and np.all(
+            (b["gt_num_cams"] >= 1) & (b["gt_num_cams"] <= 5)
+        )
+        assert np.sum(a["gt_num_cams"] > 0) == len(b["gt_boxes"])
+        assert np.all(a["gt_num_cams"][a["gt_num_pts"] == 0] == 0)
+        dropped += len(a["gt_boxes"]) - len(b["gt_boxes"])
+    assert dropped > 0
+    # The image boxes of projected_lidar_box lie inside the 160 x 90 images.
+    path = W.component_path(synthetic_waymo_root, "training", "projected_lidar_box", "scene-0000")
+    table = pq.read_table(path)
+    cu, cv, su, sv = (
+        table.column(f"[ProjectedLiDARBoxComponent].box.{k}").to_numpy()
+        for k in ("center.x", "center.y", "size.x", "size.y")
+    )
+    # An object seen at the image border may project just outside from the keyframe's
+    # pose (the camera fired a few ms off it): zero width, then.
+    assert table.num_rows > 0 and np.all((su >= 0) & (sv >= 0)) and np.mean(su * sv > 0) > 0.9
+    assert np.all((cu - su / 2 >= 0) & (cu + su / 2 <= 160))
+    assert np.all((cv - sv / 2 >= 0) & (cv + sv / 2 <= 90))
+
+
+def test_table_waymo_synthetic_rows_build_and_read_the_export(synthetic_waymo_root, tmp_path):
+    """The sweep's `--options synthetic` rows: the paper's Waymo setting on the synthetic
+    world's Waymo export (range x0.8, 2 m cells, every keyframe), the world's renders
+    fitting the model's input; make_source reads an existing export without regenerating
+    and refuses a world written without it."""
+    from experiments import sweep
+
+    table = sweep.load_table(os.path.join(REPO, "experiments", "configs", "table_waymo.py"))
+    for row in table.ROWS:
+        config = sweep.row_config(table, row, ["synthetic"], {"train.steps": 2})
+        config_lib.validate(config)
+        m, d = config.model, config.data
+        assert d.source == "waymo" and d.waymo.synthetic and d.synthetic.formats == ("waymo",)
+        assert d.root == "data/synthetic_waymo" and d.waymo.frame_interval == 1
+        assert m.pc_range == (-28.0, -60.0, -2.0, 60.0, 60.0, 4.0) and m.bev_hw == (60, 44)
+        assert (60 - -28) / 44 == (60 - -60) / 60 == 2.0 and (28 / 2, 60 / 2) == (14, 30)
+        assert m.num_cams == (5 if row == "5cam" else 1) and m.num_classes == 1
+        assert config.eval.waymo_metrics and config.train.steps == 2
+        rendered = tuple(round(v * d.synthetic.scale) for v in (900, 1600))
+        assert rendered == tuple(m.image_valid_hw) and d.resize_hw is None
+    for arg in ("front,synthetic,smoke", "5cam,synthetic,static"):
+        config_lib.validate(table.get_config(arg))
+    with pytest.raises(ValueError, match="drop nano"):
+        table.get_config("5cam,synthetic,nano")
+    # The real rows are the paper's setting, untouched by the option.
+    assert table.get_config("5cam").to_dict() == config_lib.waymo_config("base").to_dict()
+
+    config = table.get_config(f"5cam,synthetic,root={synthetic_waymo_root}")
+    source = make_source(config, "train")
+    assert len(source) == 3 and source.sample_tokens[0].startswith("scene-0000:")
+    assert len(make_source(config, "val")) == 3
+    other = tmp_path / "nuscenes_only"
+    other.mkdir()
+    (other / "synthetic_world.json").write_text(json.dumps({"seed": 0, "formats": ["nuscenes"]}))
+    config.data.root = str(other)
+    with pytest.raises(DataFormatError, match="synthetic_world.json: .* without the Waymo export"):
+        make_source(config, "train")
+    config.data.synthetic.formats = ("nuscenes",)
+    with pytest.raises(ValueError, match="formats must include 'waymo'"):
+        make_source(config, "train")
+
+
+def test_synthetic_waymo_world_generated_by_the_loop_feeds_the_model(tmp_path):
+    """`synthetic,smoke` with an empty directory: the loop's input (make_train_iterator)
+    generates the world's Waymo export there and yields clips of the model's shapes; the
+    held-out frames come from the validation contexts with LEVEL_1 / 2 vehicle GT."""
+    from bevjax import evaluate as evaluate_lib
+    from bevjax import loop
+
+    table = __import__("experiments.configs.table_waymo", fromlist=["x"])
+    root = str(tmp_path / "world")
+    config = table.get_config(f"5cam,synthetic,smoke,root={root}")
+    batch = next(loop.make_train_iterator(config))
+    assert sorted(os.listdir(os.path.join(root, "training", "camera_image"))) == [
+        "scene-0000.parquet",
+        "scene-0001.parquet",
+    ]
+    assert batch["images"].shape == (1, 1, 5, 64, 96, 3)
+    assert np.all(batch["images"][..., 54:, :, :] == 0)  # 54 rendered rows, zero padded
+    assert batch["lidar2img"].shape == (1, 1, 5, 4, 4)
+    frames = list(evaluate_lib.eval_frames(config))
+    assert len(frames) == 5 and all(f["sample_token"][0].startswith("scene-0002:") for f in frames)
+    labels = np.concatenate([np.asarray(f["gt_labels"]).ravel() for f in frames])
+    assert np.all(np.isin(labels, (-1, 0))) and np.sum(labels == 0) > 0

@@ -39,6 +39,12 @@ Frames (what `WaymoSource[i]` returns), BEV frame = the vehicle frame of that fr
   gt_difficulty (Waymo level 1 / 2: the label's, raised to 2 with <= 5 points, as the
   toolkit).
 
+Writing (the reader's inverse, as mcap_io keeps its writers beside the reader):
+`WaymoContextWriter` writes one context of the components above from `WaymoCamera`
+calibrations and per-frame images, poses and `WaymoBoxes`; `SceneWaymoWriter` writes a
+synthetic scene through it (`generate_synthetic(formats=('waymo',))`: five of the six
+cameras, the ego frame as the vehicle frame, 2 Hz keyframes as consecutive frames).
+
 The paper's setting (`config.waymo_config`): vehicles only, boxes seen by no camera
 removed, every 5th frame of the training contexts. Errors (`DataFormatError`) name the
 file and what was expected: a missing folder or file, a file that is not Parquet, a
@@ -47,7 +53,9 @@ missing column, a camera without calibration or image.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 import os
 from collections.abc import Sequence
 
@@ -595,3 +603,447 @@ def _row_group_images(path: str, group: int) -> list[bytes]:
     import pyarrow.parquet as pq
 
     return pq.ParquetFile(path).read_row_group(group, columns=[IMAGE]).column(IMAGE).to_pylist()
+
+
+# ------------------------------------------------------------------ the writer
+VISIBILITY_COMPONENTS = ("projected", "synced", "both", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class WaymoCamera:
+    """One camera of a context's calibration, in Waymo's conventions.
+
+    camera_id: camera_image.CameraName (1..5 = FRONT .. SIDE_RIGHT).
+    K: `[3, 3]` pinhole intrinsics (f_u, f_v, c_u, c_v are read from it).
+    extrinsic: `[4, 4]` camera -> vehicle, camera axes x forward, y left, z up.
+    hw: (height, width) of its images.
+    distortion: `[5]` k1, k2, p1, p2, k3 (OpenCV's plumb_bob order).
+    """
+
+    camera_id: int
+    K: np.ndarray
+    extrinsic: np.ndarray
+    hw: tuple[int, int]
+    distortion: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(5))
+
+
+@dataclasses.dataclass
+class WaymoBoxes:
+    """The lidar_box rows of one frame (M boxes), vehicle frame.
+
+    object_ids `[M]` str (key.laser_object_id: the same object keeps its id across
+    frames), types `[M]` box.BoxType, center `[M, 3]`, size_lwh `[M, 3]` (size.x is the
+    length along the heading, size.y the width), heading `[M]` rad, num_points `[M]`;
+    optional speed `[M, 2]` (m/s, vehicle axes), difficulty `[M]` (1 / 2; default 1);
+    cameras: per box the camera ids that see it, most visible first (projected_lidar_box
+    rows; the first is lidar_camera_synced_box's most_visible_camera_name, 0 for none);
+    camera_boxes: per box and camera the image box (center u, center v, width, height px).
+    """
+
+    object_ids: Sequence[str]
+    types: np.ndarray
+    center: np.ndarray
+    size_lwh: np.ndarray
+    heading: np.ndarray
+    num_points: np.ndarray
+    speed: np.ndarray | None = None
+    difficulty: np.ndarray | None = None
+    cameras: Sequence[Sequence[int]] = ()
+    camera_boxes: Sequence[Sequence[Sequence[float]]] | None = None
+
+
+class WaymoContextWriter:
+    """Writes one context (segment) in the v2 Parquet layout `WaymoSource` reads:
+    `<root>/<split folder>/<component>/<context>.parquet` for camera_calibration,
+    camera_image, vehicle_pose, lidar_box and, by `visibility`, projected_lidar_box
+    ('projected'), lidar_camera_synced_box ('synced'), both or neither ('none').
+
+    Column names and types are the release's (v2 `component.py` flattening: int8 camera
+    names and box types, int64 micros, float64 numbers, transforms as lists of 16
+    float64). `add_frame` per frame in time order, then `close()` (or use `with`); the
+    camera_image rows are written in row groups of `row_group_size` rows (default: one
+    frame's cameras).
+    """
+
+    def __init__(
+        self,
+        root: str,
+        split: str,
+        context: str,
+        cameras: Sequence[WaymoCamera],
+        *,
+        visibility: str = "projected",
+        row_group_size: int | None = None,
+    ):
+        if split not in SPLIT_DIRS:
+            raise ValueError(f"unknown Waymo split {split!r} (one of {sorted(SPLIT_DIRS)})")
+        if visibility not in VISIBILITY_COMPONENTS:
+            raise ValueError(
+                f"visibility must be one of {VISIBILITY_COMPONENTS}, got {visibility!r}"
+            )
+        ids = [int(c.camera_id) for c in cameras]
+        if not ids or len(set(ids)) != len(ids) or not all(1 <= i <= 5 for i in ids):
+            raise ValueError(f"cameras need distinct camera ids in 1..5, got {ids}")
+        self.root, self.split_dir, self.context = root, SPLIT_DIRS[split], context
+        self.cameras, self.visibility = tuple(cameras), visibility
+        self.row_group_size = int(row_group_size or len(cameras))
+        self._images: list[tuple[int, int, bytes, np.ndarray]] = []  # time, camera, jpeg, pose
+        self._poses: list[tuple[int, np.ndarray]] = []
+        self._boxes: list[tuple[int, WaymoBoxes]] = []
+        self._closed = False
+
+    def __enter__(self) -> WaymoContextWriter:
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            self.close()
+
+    def add_frame(
+        self,
+        time_us: int,
+        world_from_vehicle: np.ndarray,
+        images: Sequence[bytes],
+        boxes: WaymoBoxes | None = None,
+        image_poses: np.ndarray | None = None,
+    ) -> None:
+        """One frame: `images` (JPEG bytes, in the order of `cameras`), the vehicle pose
+        `[4, 4]`, its boxes, and the vehicle pose at each image's capture `[N, 4, 4]`
+        (camera_image's pose column; default the frame's)."""
+        if len(images) != len(self.cameras):
+            raise ValueError(
+                f"frame {time_us}: {len(images)} images for {len(self.cameras)} cameras"
+            )
+        pose = np.asarray(world_from_vehicle, np.float64).reshape(4, 4)
+        poses_at = (
+            np.broadcast_to(pose, (len(images), 4, 4)) if image_poses is None else image_poses
+        )
+        for cam, blob, at in zip(self.cameras, images, poses_at, strict=True):
+            self._images.append((int(time_us), int(cam.camera_id), bytes(blob), np.asarray(at)))
+        self._poses.append((int(time_us), pose))
+        if boxes is not None:
+            self._boxes.append((int(time_us), boxes))
+
+    # ---------------------------------------------------------------- files
+    def _write(self, component: str, columns: dict, row_group_size: int | None = None) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        path = component_path(self.root, self.split_dir, component, self.context)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        pq.write_table(pa.table(columns), path, row_group_size=row_group_size)
+
+    def close(self) -> None:
+        """Write every component file (once)."""
+        if self._closed:
+            return
+        self._closed = True
+        import pyarrow as pa
+
+        f64, i8, i64, s = pa.float64(), pa.int8(), pa.int64(), pa.string()
+
+        def transforms(matrices) -> pa.Array:
+            return pa.array(
+                [np.asarray(m, np.float64).ravel().tolist() for m in matrices],
+                pa.list_(f64, 16),
+            )
+
+        def keys(n: int) -> dict:
+            return {KEY_CONTEXT: pa.array([self.context] * n, s)}
+
+        cams = self.cameras
+        cal = {**keys(len(cams)), KEY_CAMERA: pa.array([c.camera_id for c in cams], i8)}
+        K = np.stack([np.asarray(c.K, np.float64) for c in cams])
+        for column, values in zip(INTRINSIC, (K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]),
+                                  strict=True):  # fmt: skip
+            cal[column] = pa.array(values, f64)
+        D = np.zeros((len(cams), 5))
+        for i, c in enumerate(cams):
+            d = np.ravel(np.asarray(c.distortion, np.float64))
+            if len(d) > 5:
+                raise ValueError(f"camera {c.camera_id}: {len(d)} distortion values, Waymo has 5")
+            D[i, : len(d)] = d
+        for i, column in enumerate(DISTORTION):
+            cal[column] = pa.array(D[:, i], f64)
+        cal[EXTRINSIC] = transforms(c.extrinsic for c in cams)
+        cal[WIDTH] = pa.array([int(c.hw[1]) for c in cams], pa.int32())
+        cal[HEIGHT] = pa.array([int(c.hw[0]) for c in cams], pa.int32())
+        # GLOBAL_SHUTTER (5 in RollingShutterReadOutDirection): the images are instants.
+        cal[f"{_CAL}.rolling_shutter_direction"] = pa.array([5] * len(cams), i8)
+        self._write("camera_calibration", cal)
+
+        rows = self._images
+        self._write(
+            "camera_image",
+            {
+                **keys(len(rows)),
+                KEY_TIME: pa.array([t for t, _, _, _ in rows], i64),
+                KEY_CAMERA: pa.array([c for _, c, _, _ in rows], i8),
+                IMAGE: pa.array([b for _, _, b, _ in rows], pa.binary()),
+                "[CameraImageComponent].pose.transform": transforms(p for *_, p in rows),
+                "[CameraImageComponent].pose_timestamp": pa.array(
+                    [1e-6 * t for t, _, _, _ in rows], f64
+                ),
+                "[CameraImageComponent].rolling_shutter_params.shutter": pa.array(
+                    [0.0] * len(rows), f64
+                ),
+            },
+            row_group_size=self.row_group_size,
+        )
+        self._write(
+            "vehicle_pose",
+            {
+                **keys(len(self._poses)),
+                KEY_TIME: pa.array([t for t, _ in self._poses], i64),
+                POSE: transforms(p for _, p in self._poses),
+            },
+        )
+        self._write_boxes(pa, keys, f64, i8, i64, s)
+
+    def _write_boxes(self, pa, keys, f64, i8, i64, s) -> None:
+        times, ids, types, center, size, heading, points, speed, level = ([] for _ in range(9))
+        seen: list[tuple[int, str, int, Sequence[float]]] = []  # time, object, camera, 2D box
+        most: list[int] = []
+        for t, b in self._boxes:
+            m = len(b.object_ids)
+            times += [t] * m
+            ids += [str(o) for o in b.object_ids]
+            types.append(np.asarray(b.types).reshape(m))
+            center.append(np.asarray(b.center, np.float64).reshape(m, 3))
+            size.append(np.asarray(b.size_lwh, np.float64).reshape(m, 3))
+            heading.append(np.asarray(b.heading, np.float64).reshape(m))
+            points.append(np.asarray(b.num_points).reshape(m))
+            sp = np.full((m, 2), np.nan) if b.speed is None else np.asarray(b.speed, np.float64)
+            speed.append(sp.reshape(m, 2))
+            level.append(
+                np.ones(m) if b.difficulty is None else np.asarray(b.difficulty).reshape(m)
+            )
+            cameras = list(b.cameras) or [()] * m
+            if len(cameras) != m:
+                raise ValueError(f"frame {t}: cameras for {len(cameras)} of {m} boxes")
+            for k, (o, cams) in enumerate(zip(b.object_ids, cameras, strict=True)):
+                most.append(int(cams[0]) if len(cams) else 0)
+                for j, c in enumerate(cams):
+                    box2d = (np.nan,) * 4 if b.camera_boxes is None else b.camera_boxes[k][j]
+                    seen.append((t, str(o), int(c), box2d))
+        n = len(times)
+
+        def cat(parts, shape):
+            return np.concatenate(parts).reshape(shape) if parts else np.zeros(shape)
+
+        center, size = cat(center, (n, 3)), cat(size, (n, 3))
+        speed = cat(speed, (n, 2))
+        box = {
+            **keys(n),
+            KEY_TIME: pa.array(times, i64),
+            KEY_OBJECT: pa.array(ids, s),
+            **{c: pa.array(center[:, a], f64) for a, c in enumerate(BOX_CENTER)},
+            **{c: pa.array(size[:, a], f64) for a, c in enumerate(BOX_SIZE)},
+            BOX_HEADING: pa.array(cat(heading, (n,)), f64),
+            BOX_TYPE: pa.array(cat(types, (n,)).astype(np.int8), i8),
+            BOX_POINTS: pa.array(cat(points, (n,)).astype(np.int64), i64),
+            f"{_BOX}.num_top_lidar_points_in_box": pa.array(
+                cat(points, (n,)).astype(np.int64), i64
+            ),
+            # NaN speed (unknown) is a null, as the release leaves it.
+            **{
+                c: pa.array(speed[:, a], f64, mask=np.isnan(speed[:, a]))
+                for a, c in enumerate(BOX_SPEED)
+            },
+            f"{_BOX}.speed.z": pa.array(np.zeros(n), f64, mask=np.isnan(speed[:, 0])),
+            BOX_DIFFICULTY: pa.array(cat(level, (n,)).astype(np.int8), i8),
+            f"{_BOX}.difficulty_level.tracking": pa.array(cat(level, (n,)).astype(np.int8), i8),
+        }
+        self._write("lidar_box", box)
+        if self.visibility in ("projected", "both"):
+            box2d = np.asarray([b for *_, b in seen], np.float64).reshape(len(seen), 4)
+            type_of = dict(
+                zip(zip(times, ids, strict=True), cat(types, (n,)).tolist(), strict=True)
+            )
+            proj = "[ProjectedLiDARBoxComponent]"
+            self._write(
+                "projected_lidar_box",
+                {
+                    **keys(len(seen)),
+                    KEY_TIME: pa.array([t for t, _, _, _ in seen], i64),
+                    KEY_CAMERA: pa.array([c for _, _, c, _ in seen], i8),
+                    KEY_OBJECT: pa.array([o for _, o, _, _ in seen], s),
+                    f"{proj}.box.center.x": pa.array(box2d[:, 0], f64),
+                    f"{proj}.box.center.y": pa.array(box2d[:, 1], f64),
+                    f"{proj}.box.size.x": pa.array(box2d[:, 2], f64),
+                    f"{proj}.box.size.y": pa.array(box2d[:, 3], f64),
+                    f"{proj}.type": pa.array([type_of[(t, o)] for t, o, _, _ in seen], i8),
+                },
+            )
+        if self.visibility in ("synced", "both"):
+            self._write(
+                "lidar_camera_synced_box",
+                {
+                    **keys(n),
+                    KEY_TIME: pa.array(times, i64),
+                    KEY_OBJECT: pa.array(ids, s),
+                    SYNCED_CAMERA: pa.array(most, i8),
+                    "[LiDARCameraSyncedBoxComponent].camera_synced_box.heading": pa.array(
+                        cat(heading, (n,)), f64
+                    ),
+                },
+            )
+
+
+# ------------------------------------------------------------------ the synthetic world
+# The synthetic rig's camera behind each Waymo camera. CAM_BACK has no Waymo counterpart
+# and is dropped; the back-side cameras (+-110 deg) stand in for SIDE_LEFT / SIDE_RIGHT
+# (+-90 deg in the real rig).
+SYNTHETIC_CAMERAS = {
+    "FRONT": "CAM_FRONT",
+    "FRONT_LEFT": "CAM_FRONT_LEFT",
+    "FRONT_RIGHT": "CAM_FRONT_RIGHT",
+    "SIDE_LEFT": "CAM_BACK_LEFT",
+    "SIDE_RIGHT": "CAM_BACK_RIGHT",
+}
+# SPEC 6 class -> box.BoxType. Waymo labels no cones or barriers: those are not written.
+# Every bicycle and motorcycle is a cyclist (Waymo's are ridden; the synthetic world's
+# parked ones are written as cyclists too).
+TYPE_SIGN = 3
+CLASS_TO_TYPE = {
+    "car": TYPE_VEHICLE,
+    "truck": TYPE_VEHICLE,
+    "bus": TYPE_VEHICLE,
+    "trailer": TYPE_VEHICLE,
+    "construction_vehicle": TYPE_VEHICLE,
+    "pedestrian": TYPE_PEDESTRIAN,
+    "bicycle": TYPE_CYCLIST,
+    "motorcycle": TYPE_CYCLIST,
+}
+# The 12 edges of `poses.box_corners` (bottom 0-3, top 4-7, corner k + 4 above k).
+_BOX_EDGES = (*((k, (k + 1) % 4) for k in range(4)),
+              *((k + 4, (k + 1) % 4 + 4) for k in range(4)),
+              *((k, k + 4) for k in range(4)))  # fmt: skip
+SYNTHETIC_VELOCITY_DT = 0.05  # s, half the central difference of the world's poses
+
+
+class SceneWaymoWriter:
+    """Writes one synthetic scene (`bevjax.data.synthetic.Scene`) as a Waymo v2 context
+    named after the scene, keyframe by keyframe (`write_sample`, then `close`).
+
+    - cameras: `SYNTHETIC_CAMERAS` (five of the six; CAM_BACK dropped); intrinsics as
+      they are, extrinsic = the rig's camera -> ego turned to Waymo's camera axes
+      (x forward, y left, z up); pinhole or plumb_bob distortion (Waymo's model).
+    - vehicle frame = the synthetic ego frame (rear axle on the ground, x forward, z up,
+      the vehicle frame's convention too); the vehicle pose is the ego pose at the
+      keyframe (LiDAR) time. The cameras fire a few ms off it (`CAMERA_TIME_OFFSETS`);
+      camera_image's pose column holds the ego pose at each image's time, but the
+      calibration is static, so lidar2img from the Waymo files ignores that motion (as
+      `WaymoSource` does on the real data).
+    - frames: the 2 Hz keyframes as consecutive frames at their own times (Waymo is
+      10 Hz, so train on them with frame_interval 1).
+    - boxes: every annotated object of `CLASS_TO_TYPE` (cones and barriers skipped) in
+      the vehicle frame, speed = the world's velocity (central difference of the
+      object's poses) in the vehicle axes, num_lidar_points_in_box = the world's point
+      stand-in, difficulty 1 (the reader makes <= 5 points LEVEL_2); projected_lidar_box
+      rows for the cameras where the rendering shows a pixel of the object, with the
+      image box of its projected corners.
+    - images: the JPEG bytes given, not re-encoded.
+    """
+
+    def __init__(self, root: str, split: str, scene):
+        rig = scene.rig
+        model = str(rig.get("model") or "pinhole").lower()
+        if model in ("pinhole", "none", ""):
+            D = np.zeros(5)
+        elif model == "plumb_bob":
+            D = np.ravel(np.asarray(rig.get("D", ()), np.float64))
+        else:
+            raise ValueError(
+                f"Waymo v2 calibration holds the plumb_bob model only, the synthetic rig is "
+                f"{model!r}: write it with formats without 'waymo'"
+            )
+        names = list(rig["names"])
+        self.rig_index = [names.index(SYNTHETIC_CAMERAS[c]) for c in WAYMO_CAMERAS]
+        self.scene = scene
+        self.hw = tuple(int(v) for v in rig["image_hw"])
+        cameras = [
+            WaymoCamera(
+                camera_id=CAMERA_IDS[name],
+                K=rig["K"][i],
+                extrinsic=rig["cam2ego"][i] @ WAYMO_TO_PINHOLE,  # Waymo axes -> ego
+                hw=self.hw,
+                distortion=D,
+            )
+            for name, i in zip(WAYMO_CAMERAS, self.rig_index, strict=True)
+        ]
+        self.ego2img = camera_lidar2img(
+            np.stack([c.K for c in cameras]), np.stack([c.extrinsic for c in cameras])
+        )
+        self.writer = WaymoContextWriter(root, split, scene.name, cameras)
+
+    def write_sample(self, k: int, rendered, jpegs: Sequence[bytes]) -> None:
+        """Keyframe `k`: a `synthetic.RenderedSample` and its six JPEGs (rig order)."""
+        scene = self.scene
+        ego2global = np.asarray(rendered.lidar_ego2global, np.float64)
+        global2ego = poses.invert_transform(ego2global)
+        names = [CLASS_NAMES[int(label)] for label in rendered.label]
+        keep = np.asarray([n in CLASS_TO_TYPE for n in names], bool)
+        rows = np.flatnonzero(keep)
+        instance = np.asarray(rendered.instance)[rows]
+        center = rendered.translation[rows] @ global2ego[:3, :3].T + global2ego[:3, 3]
+        ego_yaw = math.atan2(ego2global[1, 0], ego2global[0, 0])
+        heading = np.angle(np.exp(1j * (rendered.yaw[rows] - ego_yaw)))
+        # The world's velocity of each object at the keyframe, in the vehicle axes.
+        t = float(scene.sample_times[k])
+        dt = SYNTHETIC_VELOCITY_DT
+        ahead = scene.objects.poses(scene.road, t + dt)[0][instance]
+        behind = scene.objects.poses(scene.road, t - dt)[0][instance]
+        velocity = (ahead - behind)[:, :2] / (2 * dt)
+        speed = velocity @ global2ego[:2, :2].T
+        wlh = rendered.size_wlh[rows]
+        size_lwh = wlh[:, [1, 0, 2]]
+        visible = np.asarray(rendered.camera_visible_px)[rows][:, self.rig_index]  # [M, 5]
+        boxes9 = boxes_from_columns(center, size_lwh, heading, speed)
+        cameras, camera_boxes = [], []
+        for m in range(len(rows)):
+            order = [c for c in np.argsort(-visible[m], kind="stable") if visible[m, c] > 0]
+            cameras.append([CAMERA_IDS[WAYMO_CAMERAS[c]] for c in order])
+            camera_boxes.append([self._image_box(boxes9[m], c) for c in order])
+        boxes = WaymoBoxes(
+            object_ids=[str(int(i)) for i in instance],
+            types=np.asarray([CLASS_TO_TYPE[names[r]] for r in rows], np.int64),
+            center=center,
+            size_lwh=size_lwh,
+            heading=heading,
+            num_points=np.asarray(rendered.num_lidar_pts)[rows],
+            speed=speed,
+            cameras=cameras,
+            camera_boxes=camera_boxes,
+        )
+        self.writer.add_frame(
+            rendered.lidar_time_us,
+            ego2global,
+            [jpegs[i] for i in self.rig_index],
+            boxes,
+            image_poses=np.asarray(rendered.camera_ego2global)[self.rig_index],
+        )
+
+    def _image_box(self, box: np.ndarray, camera: int) -> tuple[float, float, float, float]:
+        """(centre u, centre v, width, height) px of the box's image extent in `camera`:
+        its corners in front of the camera and the points where its edges cross the near
+        plane, projected (pinhole) and clipped to the image."""
+        corners = poses.box_corners(box[None, :7])[0]
+        cam = np.concatenate([corners, np.ones((8, 1))], 1) @ self.ego2img[camera].T
+        near = 1e-2  # m; the depth of the projection's third row
+        points = [cam[k] for k in range(8) if cam[k, 2] > near]
+        for a, b in _BOX_EDGES:
+            if (cam[a, 2] > near) != (cam[b, 2] > near):
+                t = (near - cam[a, 2]) / (cam[b, 2] - cam[a, 2])
+                points.append(cam[a] + t * (cam[b] - cam[a]))
+        if not points:
+            return (math.nan,) * 4
+        points = np.stack(points)
+        uv = points[:, :2] / points[:, 2:3]
+        h, w = self.hw
+        lo = np.clip(uv.min(0), [0, 0], [w, h])
+        hi = np.clip(uv.max(0), [0, 0], [w, h])
+        return (*(0.5 * (lo + hi)).tolist(), *(hi - lo).tolist())
+
+    def close(self) -> None:
+        self.writer.close()
