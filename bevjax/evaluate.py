@@ -185,10 +185,11 @@ def waymo_metrics(
 ) -> dict[str, float]:
     """The paper's Table 2 numbers of the vehicle class.
 
-    Waymo metrics (`bevjax.eval.waymo.average_precision`): 'L1/AP@t', 'L1/APH@t' against
-    the LEVEL_1 GT only, 'L2/AP@t', 'L2/APH@t' against all (LEVEL_1 + LEVEL_2). The
-    toolkit ignores detections matched to a LEVEL_2 box in its LEVEL_1 score; here they
-    count as false positives, so L1 reads a little low.
+    Waymo metrics (`bevjax.eval.waymo.average_precision`): 'L1/AP@t', 'L1/APH@t' and
+    'L2/AP@t', 'L2/APH@t'. Detections match against all GT boxes at both levels; L1
+    misses only its LEVEL_1 boxes, so a detection of a LEVEL_2 box is a true positive
+    at L1 too and an unseen LEVEL_2 box costs only L2 (the toolkit's rule); 'L1/num_gt'
+    counts the LEVEL_1 boxes.
     nuScenes metrics of the same class ('car' of `nuscenes['per_class']`): 'AP', 'ATE',
     'ASE', 'AOE' and 'NDS_dagger', the paper's NDS with ATE and AAE set to 1:
     (5 AP + (1 - ASE) + (1 - AOE) + (1 - AVE)) / 10, each TP term at least 0 (AVE NaN,
@@ -198,9 +199,12 @@ def waymo_metrics(
 
     out: dict[str, float] = {}
     for level in (1, 2):
-        gt = [f["gt"][f["level"] <= level] for f in frames]
         ap = waymo_eval.average_precision(
-            gt, [f["pred"] for f in frames], [f["score"] for f in frames], iou_thresholds
+            [f["gt"] for f in frames],
+            [f["pred"] for f in frames],
+            [f["score"] for f in frames],
+            iou_thresholds,
+            gt_counted=[f["level"] <= level for f in frames],
         )
         for t in iou_thresholds:
             out[f"L{level}/AP@{t}"] = ap[f"AP@{t}"]

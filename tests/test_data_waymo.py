@@ -332,9 +332,10 @@ def test_table_waymo_rows_and_the_paper_setting():
 
 
 def test_waymo_metrics_levels_heading_and_nds_dagger():
-    """Hand cases: a detection on the LEVEL_2 box ranked first is a false positive for
-    L1 only (AP 1/2: precision 1/2 at full recall), a 90-degree heading error halves APH,
-    and NDS-dagger = (5 AP + (1 - ASE) + (1 - AOE) + 0 for a NaN AVE) / 10."""
+    """Hand cases: a detection of the LEVEL_2 box is a true positive at L1 too (the
+    toolkit's rule: L1 AP 1, not the 1/2 of dropping the box), a LEVEL_2 box left unseen
+    costs L2 only, a 90-degree heading error halves APH, and NDS-dagger = (5 AP +
+    (1 - ASE) + (1 - AOE) + 0 for a NaN AVE) / 10."""
     from bevjax import evaluate as evaluate_lib
 
     a = [0.0, 0.0, 1.0, 2.0, 4.5, 1.6, 0.0, 0.0, 0.0]
@@ -357,9 +358,16 @@ def test_waymo_metrics_levels_heading_and_nds_dagger():
                                       "AVE": float("nan")}}}  # fmt: skip
     frames = [evaluate_lib.waymo_frame(frame, detections)]
     out = evaluate_lib.waymo_metrics(frames, nuscenes)
-    assert out["L2/AP@0.7"] == pytest.approx(1.0) and out["L1/AP@0.7"] == pytest.approx(0.5)
+    assert out["L2/AP@0.7"] == pytest.approx(1.0) and out["L1/AP@0.7"] == pytest.approx(1.0)
     assert out["L1/num_gt"] == 1 and out["L2/num_gt"] == 2
     assert out["NDS_dagger"] == pytest.approx((5 * 0.4 + 0.8 + 0.9) / 10)
+    detections["valid"] = np.array([False, True, False])  # only a (LEVEL_1) is found
+    out = evaluate_lib.waymo_metrics([evaluate_lib.waymo_frame(frame, detections)], nuscenes)
+    assert out["L1/AP@0.7"] == pytest.approx(1.0) and out["L2/AP@0.7"] == pytest.approx(0.5)
+    detections["valid"] = np.array([True, False, False])  # only b (LEVEL_2) is found
+    out = evaluate_lib.waymo_metrics([evaluate_lib.waymo_frame(frame, detections)], nuscenes)
+    # L1: a true positive, then a still missed: recall 1 / (1 + 1) at precision 1.
+    assert out["L1/AP@0.7"] == pytest.approx(0.5) and out["L2/AP@0.7"] == pytest.approx(0.5)
     detections["boxes"] = np.array([turned, b, a])
     detections["valid"] = np.array([True, True, False])
     out = evaluate_lib.waymo_metrics([evaluate_lib.waymo_frame(frame, detections)], nuscenes)

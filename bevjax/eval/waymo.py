@@ -10,8 +10,15 @@
   counted with its heading accuracy w = 1 - min(|d|, 2 pi - |d|) / pi in both the
   precision and the recall numerators.
 
-This follows the paper's protocol, not the Waymo toolkit bit for bit (the toolkit also
-splits LEVEL_1 / LEVEL_2 by lidar points and samples the PR curve at score cutoffs).
+Difficulty levels as the Waymo toolkit counts them (`detection_metrics.cc`,
+ComputeDetectionMeasurementFromMatchingResult): detections are matched against every GT
+box of the frame; at a level, any match is a true positive, an unmatched detection a
+false positive, and only the unmatched GT of that level or below are false negatives
+(`gt_counted`), so recall = TP / (TP + FN) and a detection of a LEVEL_2 box does not
+hurt LEVEL_1.
+This follows the paper's protocol, not the Waymo toolkit bit for bit (the toolkit
+matches with the Hungarian algorithm at each of its score cutoffs, where this matches
+greedily in score order and integrates over all points).
 Box layout: [x, y, z, w, l, h, yaw] (the first 7 of the 9-value boxes; length along yaw).
 """
 
@@ -118,14 +125,18 @@ def average_precision(
     pred_boxes: Sequence[np.ndarray],
     pred_scores: Sequence[np.ndarray],
     iou_thresholds: Sequence[float] = (0.5, 0.7),
+    gt_counted: Sequence[np.ndarray] | None = None,
 ) -> dict[str, float]:
     """AP and APH of one class over frames.
 
     Args:
       gt_boxes: per frame [G_f, >=7]; pred_boxes: per frame [P_f, >=7];
       pred_scores: per frame [P_f].
+      gt_counted: per frame [G_f] bool, the GT boxes of the evaluated difficulty level:
+        a detection may match any GT box, but only counted ones are missed when
+        unmatched (default: all).
     Returns:
-      {'AP@0.5', 'APH@0.5', 'AP@0.7', 'APH@0.7', 'num_gt', 'num_pred'}.
+      {'AP@0.5', 'APH@0.5', 'AP@0.7', 'APH@0.7', 'num_gt' (counted), 'num_pred'}.
     """
     if not len(gt_boxes) == len(pred_boxes) == len(pred_scores):
         raise ValueError("gt_boxes, pred_boxes and pred_scores need one entry per frame")
@@ -135,19 +146,29 @@ def average_precision(
     for f, (p, s) in enumerate(zip(preds, scores, strict=True)):
         if s.shape[0] != p.shape[0]:
             raise ValueError(f"frame {f}: {p.shape[0]} boxes but {s.shape[0]} scores")
+    if gt_counted is None:
+        counted = [np.ones(g.shape[0], bool) for g in gts]
+    else:
+        if len(gt_counted) != len(gts):
+            raise ValueError("gt_counted needs one entry per frame")
+        counted = [np.asarray(c, bool).reshape(-1) for c in gt_counted]
+        for f, (c, g) in enumerate(zip(counted, gts, strict=True)):
+            if c.shape[0] != g.shape[0]:
+                raise ValueError(f"frame {f}: {g.shape[0]} GT boxes but {c.shape[0]} gt_counted")
     ious = [iou_3d(p, g) for p, g in zip(preds, gts, strict=True)]  # [P_f, G_f] per frame
     frame_of = np.concatenate(
         [np.full(p.shape[0], f) for f, p in enumerate(preds)] + [np.zeros(0, int)]
     )
     row_in_frame = np.concatenate([np.arange(p.shape[0]) for p in preds] + [np.zeros(0, int)])
     score = np.concatenate(scores + [np.zeros(0)])
-    num_gt = int(sum(g.shape[0] for g in gts))
+    num_gt = int(sum(c.sum() for c in counted))
     order = np.lexsort((np.arange(score.shape[0]), -score))  # score descending, stable
 
     result: dict[str, float] = {"num_gt": num_gt, "num_pred": int(score.shape[0])}
     for threshold in iou_thresholds:
         taken = [np.zeros(iou.shape[1], bool) for iou in ious]
         tp = np.zeros(score.shape[0])
+        tp_counted = np.zeros(score.shape[0])  # true positives on a counted GT box
         weight = np.zeros(score.shape[0])
         for rank, k in enumerate(order):
             f, row = frame_of[k], row_in_frame[k]
@@ -158,6 +179,7 @@ def average_precision(
             if candidate[j] >= threshold:
                 taken[f][j] = True
                 tp[rank] = 1.0
+                tp_counted[rank] = float(counted[f][j])
                 weight[rank] = heading_accuracy(preds[f][row, 6], gts[f][j, 6])
         if num_gt == 0 or score.shape[0] == 0:
             result[f"AP@{threshold}"] = 0.0
@@ -165,6 +187,8 @@ def average_precision(
             continue
         count = np.arange(1, score.shape[0] + 1)
         tp_cum, weight_cum = np.cumsum(tp), np.cumsum(weight)
-        result[f"AP@{threshold}"] = _envelope_ap(tp_cum / count, tp_cum / num_gt)
-        result[f"APH@{threshold}"] = _envelope_ap(weight_cum / count, weight_cum / num_gt)
+        # TP + FN: the counted GT, plus the matched ones that are not counted.
+        positives = num_gt + tp_cum - np.cumsum(tp_counted)
+        result[f"AP@{threshold}"] = _envelope_ap(tp_cum / count, tp_cum / positives)
+        result[f"APH@{threshold}"] = _envelope_ap(weight_cum / count, weight_cum / positives)
     return result
