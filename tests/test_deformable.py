@@ -209,7 +209,7 @@ def small_chunks(monkeypatch):
     assert deformable._chunk_rows(BS * NQ, floats_per_row) == (4, 3)
 
 
-@pytest.mark.parametrize("impl", ["chunked", "chunked_remat"])
+@pytest.mark.parametrize("impl", ["chunked", "inloop", "chunked_remat"])
 def test_msda_small_chunks_match_reference(inputs, small_chunks, impl):
     value, locations, weights = inputs
     got = VARIANTS[impl](value, SHAPES, locations, weights)
@@ -236,7 +236,9 @@ def grad_inputs():
 
 
 # packed_map / corners_vmap differ from these only by lax.map vs vmap (forward parity above).
-@pytest.mark.parametrize("impl", ["chunked", "chunked_remat", "packed_vmap", "corners_map"])
+@pytest.mark.parametrize(
+    "impl", ["chunked", "inloop", "chunked_remat", "packed_vmap", "corners_map"]
+)
 def test_msda_gradients(grad_inputs, impl, monkeypatch):
     shapes, value, locations, weights = grad_inputs
     # 2 (batch, query) rows per chunk (3 rows in all) so the chunked VJP loops and pads.
@@ -252,13 +254,25 @@ def test_msda_gradients(grad_inputs, impl, monkeypatch):
             return VARIANTS[impl](v, shapes, l, w)
 
         assert op(*args).dtype == jnp.float64
-        modes = ("rev", "fwd") if impl != "chunked" else ("rev",)  # custom_vjp: reverse only
+        custom_vjp = impl in ("chunked", "inloop")
+        modes = ("rev",) if custom_vjp else ("rev", "fwd")  # custom_vjp: reverse only
         check_grads(op, args, order=1, modes=modes)
 
 
-def test_chunked_vjp_matches_autodiff(inputs, small_chunks):
+# The library's three paths: precomputed corners with the unrolled forward (the default at
+# these sizes), precomputed with the gather + dot forward (ops wider than UNROLL_MAX), and
+# per-chunk corners (inputs over PRECOMPUTE_BYTES).
+@pytest.mark.parametrize(
+    "path", [{}, {"UNROLL_MAX": 0}, {"PRECOMPUTE_BYTES": 0}], ids=["unrolled", "dot", "inloop"]
+)
+def test_chunked_vjp_matches_autodiff(inputs, small_chunks, monkeypatch, path):
     # The custom VJP against autodiff of the unchunked gather, float32, all three inputs.
+    for name, setting in path.items():
+        monkeypatch.setattr(deformable, name, setting)
     value, locations, weights = inputs
+    out = multi_scale_deformable_attention(value, SHAPES, locations, weights)
+    want = reference_msda(value, SHAPES, locations, weights)
+    np.testing.assert_allclose(np.asarray(out), want, atol=1e-5, rtol=0)
     cotangent = np.random.default_rng(4).normal(size=(BS, NQ, HEADS * DH)).astype(np.float32)
 
     def pullback(msda):

@@ -14,7 +14,10 @@ every point of every level of every head are read by a single gather ("packed").
 
 The implementation walks the (batch, query) rows in fixed-size chunks so memory stays at
 inputs + outputs + one chunk, forward and backward (custom VJP: the value gradient is a
-chunked scatter-add). `bilinear_sample` is its one-level, one-head, one-point case. The
+chunked scatter-add). Where all corner indices and weights fit PRECOMPUTE_BYTES they are
+computed once before the loop and the forward sums single-row gathers without storing
+them (3x less CPU time on the tiny TSA shape); beyond that, each chunk computes its own.
+`bilinear_sample` is its one-level, one-head, one-point case. The
 unchunked layouts it was measured against (one gather vs four, vmap vs lax.map over heads,
 autodiff through a rematerialised scan) live in `experiments/benchmarks/ops.py`.
 
@@ -112,7 +115,7 @@ def bilinear_sample(
     # The one-level, one-head, one-point case of the chunked deformable attention, so large
     # samplings (BEV warp, DCNv2) get its bounded memory and scatter-add VJP too.
     points = math.prod(locations.shape[:-1])
-    out = _msda_chunked(
+    out = _msda(
         ((height, width),),
         value.reshape(1, height * width, 1, value.shape[-1]),
         locations.reshape(1, points, 1, 1, 1, 2),
@@ -311,6 +314,194 @@ def _msda_chunked_bwd(spatial_shapes, residuals, cotangent):
 _msda_chunked.defvjp(_msda_chunked_fwd, _msda_chunked_bwd)
 
 
+# ------------------------------------------------- precomputed corners, unrolled gathers
+#
+# Where the corner indices and weights of all points fit PRECOMPUTE_BYTES (the tiny and
+# small shapes, TSA, the decoder, the BEV warp) they are computed once, vectorised, before
+# the chunk loop, and the loop only gathers. Two things made the in-loop form slow on CPU
+# (measured in the XLA CPU profile of the tiny TSA shape, issue 16): XLA fuses the index
+# arithmetic into the gather, so it is recomputed for every one of the dh floats of a row;
+# and the gathered rows [r, heads, K, dh] are written out and read back by a batched dot.
+# Here the forward sums K = L*P*4 single-row gathers weighted in one elementwise loop, so
+# no gathered row is ever stored (K is at most UNROLL_MAX; wider ops keep the dot). The
+# backward gathers, dots and scatter-adds per chunk as before, but pulls the weight
+# gradient back to locations and attention weights once after the loop, with the sum over
+# the four corners written out: XLA CPU's fused reduce over a minor axis of size 4 ran at
+# a fraction of memory speed there.
+PRECOMPUTE_BYTES = 2**28
+UNROLL_MAX = 32
+
+
+def _precomputable(value_shape, sampling_shape) -> bool:
+    bs, _, heads, _ = value_shape
+    nq, levels, points = sampling_shape[1], sampling_shape[3], sampling_shape[4]
+    # int32 index + float32 weight per (row, head, level, point, corner)
+    return bs * nq * heads * levels * points * 4 * 8 <= PRECOMPUTE_BYTES
+
+
+def _corner_rows(
+    spatial_shapes: tuple[tuple[int, int], ...],
+    value_shape: tuple[int, ...],
+    sampling_locations: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Rows and bilinear weights of every corner of every point, all at once.
+
+    sampling_locations [bs, nq, heads, L, P, 2] -> indices [bs, nq, heads, L, P, 4] int32
+    into value viewed as rows [bs*S*heads, dh] ((b * S + level_start + pixel) * heads +
+    head), bilinear weights [bs, nq, heads, L, P, 4] (float32 or wider; attention weights
+    not applied).
+    """
+    bs, length, heads, _ = value_shape
+    level_indices, level_weights = [], []
+    start = 0
+    for level, (height, width) in enumerate(spatial_shapes):
+        idx, w = _corner_indices_and_weights(sampling_locations[:, :, :, level], height, width)
+        level_indices.append(idx + start)
+        level_weights.append(w)
+        start += height * width
+    pixel = jnp.stack(level_indices, axis=3)
+    batch = jnp.arange(bs, dtype=jnp.int32).reshape(bs, 1, 1, 1, 1, 1)
+    head = jnp.arange(heads, dtype=jnp.int32).reshape(1, 1, heads, 1, 1, 1)
+    return (batch * length + pixel) * heads + head, jnp.stack(level_weights, axis=3)
+
+
+def _take_rows(rows: jax.Array, indices: jax.Array) -> jax.Array:
+    """rows [N, dh], indices [...] int32 already in [0, N) -> [..., dh]. lax.gather directly:
+    jnp indexing would add a negative-index fix-up to every gathered element."""
+    dims = jax.lax.GatherDimensionNumbers(
+        offset_dims=(indices.ndim,), collapsed_slice_dims=(0,), start_index_map=(0,)
+    )
+    return jax.lax.gather(
+        rows,
+        indices[..., None],
+        dims,
+        (1, rows.shape[1]),
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+
+
+def _add_rows(rows: jax.Array, indices: jax.Array, updates: jax.Array) -> jax.Array:
+    """rows [N, dh] + scatter of updates [..., dh] at indices [...] (in [0, N))."""
+    dims = jax.lax.ScatterDimensionNumbers(
+        update_window_dims=(indices.ndim,),
+        inserted_window_dims=(0,),
+        scatter_dims_to_operand_dims=(0,),
+    )
+    return jax.lax.scatter_add(
+        rows,
+        indices[..., None],
+        updates,
+        dims,
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+
+
+def _precomputed_chunks(spatial_shapes, value, sampling_locations, attention_weights):
+    """(num_rows, rows_per_chunk, num_chunks, indices and combined weights [C, r, heads, K],
+    bilinear weights [bs, nq, heads, L, P, 4], attention weights in their dtype)."""
+    bs, _, heads, dh = value.shape
+    nq, levels, points = (sampling_locations.shape[i] for i in (1, 3, 4))
+    num_rows, k = bs * nq, levels * points * 4
+    rows_per_chunk, num_chunks = _chunk_rows(num_rows, heads * k * dh)
+    indices, bilinear = _corner_rows(spatial_shapes, value.shape, sampling_locations)
+    attention = attention_weights.astype(bilinear.dtype)
+    weights = bilinear * attention[..., None]
+    chunks = tuple(
+        _chunked(x.reshape(num_rows, heads, k), rows_per_chunk, num_chunks)
+        for x in (indices, weights)
+    )
+    return num_rows, rows_per_chunk, num_chunks, chunks, bilinear, attention
+
+
+def _msda_precomputed_forward(spatial_shapes, value, sampling_locations, attention_weights):
+    bs, _, heads, dh = value.shape
+    nq = sampling_locations.shape[1]
+    num_rows, _, _, chunks, bilinear, _ = _precomputed_chunks(
+        spatial_shapes, value, sampling_locations, attention_weights
+    )
+    accumulate = _at_least_float32(value.dtype, bilinear.dtype)
+    value_rows = value.reshape(-1, dh)
+
+    def body(chunk):
+        indices, weights = chunk  # [r, heads, K]
+        weights = weights.astype(accumulate)
+        if indices.shape[-1] > UNROLL_MAX:
+            rows = _take_rows(value_rows, indices).astype(accumulate)
+            return jnp.einsum("rhk,rhkd->rhd", weights, rows, precision=jax.lax.Precision.HIGHEST)
+        # One elementwise loop over the output: sum_k w_k * value[index_k], nothing stored.
+        out = None
+        for k in range(indices.shape[-1]):
+            term = weights[..., k, None] * _take_rows(value_rows, indices[..., k]).astype(
+                accumulate
+            )
+            out = term if out is None else out + term
+        return out
+
+    out = jax.lax.map(body, chunks)  # [C, r, heads, dh]
+    return _unchunked(out, num_rows).reshape(bs, nq, heads * dh)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _msda_precomputed(spatial_shapes, value, sampling_locations, attention_weights):
+    return _msda_precomputed_forward(spatial_shapes, value, sampling_locations, attention_weights)
+
+
+def _msda_precomputed_fwd(spatial_shapes, value, sampling_locations, attention_weights):
+    out = _msda_precomputed_forward(spatial_shapes, value, sampling_locations, attention_weights)
+    return out, (value, sampling_locations, attention_weights)
+
+
+def _msda_precomputed_bwd(spatial_shapes, residuals, cotangent):
+    value, sampling_locations, attention_weights = residuals
+    _, _, heads, dh = value.shape
+    num_rows, rows_per_chunk, num_chunks, chunks, bilinear, attention = _precomputed_chunks(
+        spatial_shapes, *residuals
+    )
+    accumulate = _at_least_float32(value.dtype, bilinear.dtype)
+    cotangent_chunks = _chunked(
+        cotangent.reshape(num_rows, heads, dh).astype(accumulate), rows_per_chunk, num_chunks
+    )
+    value_rows = value.reshape(-1, dh)
+
+    def step(value_grad, chunk):
+        indices, weights, out_grad = chunk  # [r, heads, K], [r, heads, K], [r, heads, dh]
+        rows = _take_rows(value_rows, indices).astype(accumulate)  # [r, heads, K, dh]
+        weight_grad = jnp.einsum(
+            "rhkd,rhd->rhk", rows, out_grad, precision=jax.lax.Precision.HIGHEST
+        )
+        updates = weights.astype(accumulate)[..., None] * out_grad[:, :, None, :]
+        return _add_rows(value_grad, indices, updates), weight_grad
+
+    value_grad, weight_grad = jax.lax.scan(
+        step,
+        jnp.zeros(value_rows.shape, accumulate),
+        (*chunks, cotangent_chunks),
+    )
+    weight_grad = _unchunked(weight_grad, num_rows).reshape(bilinear.shape).astype(bilinear.dtype)
+    # d out / d attention = the bilinear weights; the corner sum spelt out (see above).
+    attention_grad = sum(weight_grad[..., c] * bilinear[..., c] for c in range(4))
+    _, pullback = jax.vjp(
+        lambda l: _corner_rows(spatial_shapes, value.shape, l)[1], sampling_locations
+    )
+    (location_grad,) = pullback(weight_grad * attention[..., None])
+    return (
+        value_grad.reshape(value.shape).astype(value.dtype),
+        location_grad.astype(sampling_locations.dtype),
+        attention_grad.astype(attention_weights.dtype),
+    )
+
+
+_msda_precomputed.defvjp(_msda_precomputed_fwd, _msda_precomputed_bwd)
+
+
+def _msda(spatial_shapes, value, sampling_locations, attention_weights):
+    """The precomputed-corner form where its indices fit PRECOMPUTE_BYTES, else the chunked
+    form that computes them per chunk (bounded memory at any size). -> [bs, nq, heads*dh]."""
+    if _precomputable(value.shape, sampling_locations.shape):
+        return _msda_precomputed(spatial_shapes, value, sampling_locations, attention_weights)
+    return _msda_chunked(spatial_shapes, value, sampling_locations, attention_weights)
+
+
 def multi_scale_deformable_attention(
     value: jax.Array,
     spatial_shapes: Sequence[tuple[int, int]],
@@ -368,5 +559,5 @@ def multi_scale_deformable_attention(
             f"{list(expected)}, got {attention_weights.shape}"
         )
 
-    out = _msda_chunked(shapes, value, sampling_locations, attention_weights)
+    out = _msda(shapes, value, sampling_locations, attention_weights)
     return out.astype(value.dtype)

@@ -5,7 +5,10 @@ memory chunks of (batch, query) rows, custom VJP); the other layouts it was meas
 against live here (`VARIANTS`), not in the library, and `tests/test_deformable.py`
 checks each against the slow reference:
 
-  chunked:       `bevjax.ops.multi_scale_deformable_attention` itself (the baseline)
+  chunked:       `bevjax.ops.multi_scale_deformable_attention` itself (the baseline; the
+                 precomputed-corner form where its indices fit, else `inloop`)
+  inloop:        the chunked form that computes corner indices inside each chunk (the
+                 library's path for large shapes, and its only path before issue 16)
   chunked_remat: the same chunked forward, autodiff through a rematerialised scan
   packed_vmap:   corners of all levels and points in one gather; vmap over batch and heads
   packed_map:    same gather; lax.map over heads (vmap over batch inside)
@@ -52,6 +55,7 @@ from bevjax.ops.deformable import (
     _chunk_forward,
     _corner_indices_and_weights,
     _gather_rows,
+    _msda_chunked,
     _rows_and_chunks,
     _unchunked,
 )
@@ -77,6 +81,18 @@ def _chunked_remat(value, spatial_shapes, sampling_locations, attention_weights)
 
     out = jax.lax.map(body, chunks)
     return _unchunked(out, num_rows).reshape(bs, nq, heads * dh).astype(value.dtype)
+
+
+def _inloop(value, spatial_shapes, sampling_locations, attention_weights):
+    """The library's chunked form with indices computed per chunk, at every size."""
+    value = jnp.asarray(value)
+    out = _msda_chunked(
+        _static_shapes(spatial_shapes),
+        value,
+        jnp.asarray(sampling_locations),
+        jnp.asarray(attention_weights),
+    )
+    return out.astype(value.dtype)
 
 
 # ---------------------------------------------------------------- unchunked, heads first
@@ -171,6 +187,7 @@ def _static_shapes(spatial_shapes: Sequence[Sequence[int]]) -> tuple[tuple[int, 
 
 VARIANTS: dict[str, Callable] = {
     "chunked": multi_scale_deformable_attention,
+    "inloop": _inloop,
     "chunked_remat": _chunked_remat,
     "packed_vmap": _heads_first(_over_batch_and_heads_vmap(_weighted_gather)),
     "packed_map": _heads_first(_over_heads_map(_weighted_gather)),
