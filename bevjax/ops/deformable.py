@@ -16,7 +16,8 @@ The implementation walks the (batch, query) rows in fixed-size chunks so memory 
 inputs + outputs + one chunk, forward and backward (custom VJP: the value gradient is a
 chunked scatter-add). Where all corner indices and weights fit PRECOMPUTE_BYTES they are
 computed once before the loop and the forward sums single-row gathers without storing
-them (3x less CPU time on the tiny TSA shape); beyond that, each chunk computes its own.
+them (3x less CPU time on the tiny TSA shape; CPU only for now); beyond that, and on
+accelerators, each chunk computes its own.
 `bilinear_sample` is its one-level, one-head, one-point case. The
 unchunked layouts it was measured against (one gather vs four, vmap vs lax.map over heads,
 autodiff through a rematerialised scan) live in `experiments/benchmarks/ops.py`.
@@ -327,16 +328,21 @@ _msda_chunked.defvjp(_msda_chunked_fwd, _msda_chunked_bwd)
 # backward gathers, dots and scatter-adds per chunk as before, but pulls the weight
 # gradient back to locations and attention weights once after the loop, with the sum over
 # the four corners written out: XLA CPU's fused reduce over a minor axis of size 4 ran at
-# a fraction of memory speed there.
-PRECOMPUTE_BYTES = 2**28
+# a fraction of memory speed there. Measured on CPU only: on accelerators (budget 0 until
+# measured there) the per-chunk form stays, where recomputing an index is cheap.
+PRECOMPUTE_BYTES: int | None = None
+_PRECOMPUTE_BYTES_BY_BACKEND = {"cpu": 2**28}
 UNROLL_MAX = 32
 
 
 def _precomputable(value_shape, sampling_shape) -> bool:
+    budget = PRECOMPUTE_BYTES
+    if budget is None:
+        budget = _PRECOMPUTE_BYTES_BY_BACKEND.get(jax.default_backend(), 0)
     bs, _, heads, _ = value_shape
     nq, levels, points = sampling_shape[1], sampling_shape[3], sampling_shape[4]
     # int32 index + float32 weight per (row, head, level, point, corner)
-    return bs * nq * heads * levels * points * 4 * 8 <= PRECOMPUTE_BYTES
+    return bs * nq * heads * levels * points * 4 * 8 <= budget
 
 
 def _corner_rows(
