@@ -358,6 +358,18 @@ def _corner_rows(
     not applied).
     """
     bs, length, heads, _ = value_shape
+    pixel, weights = level_corners(spatial_shapes, sampling_locations)
+    batch = jnp.arange(bs, dtype=jnp.int32).reshape(bs, 1, 1, 1, 1, 1)
+    head = jnp.arange(heads, dtype=jnp.int32).reshape(1, 1, heads, 1, 1, 1)
+    return (batch * length + pixel) * heads + head, weights
+
+
+def level_corners(
+    spatial_shapes: tuple[tuple[int, int], ...], sampling_locations: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """sampling_locations [bs, nq, heads, L, P, 2] -> indices [bs, nq, heads, L, P, 4] int32
+    of the four corners into the concatenated levels (level_start + pixel), and their
+    bilinear weights [bs, nq, heads, L, P, 4]."""
     level_indices, level_weights = [], []
     start = 0
     for level, (height, width) in enumerate(spatial_shapes):
@@ -365,10 +377,7 @@ def _corner_rows(
         level_indices.append(idx + start)
         level_weights.append(w)
         start += height * width
-    pixel = jnp.stack(level_indices, axis=3)
-    batch = jnp.arange(bs, dtype=jnp.int32).reshape(bs, 1, 1, 1, 1, 1)
-    head = jnp.arange(heads, dtype=jnp.int32).reshape(1, 1, heads, 1, 1, 1)
-    return (batch * length + pixel) * heads + head, jnp.stack(level_weights, axis=3)
+    return jnp.stack(level_indices, axis=3), jnp.stack(level_weights, axis=3)
 
 
 def _take_rows(rows: jax.Array, indices: jax.Array) -> jax.Array:

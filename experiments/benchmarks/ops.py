@@ -53,11 +53,11 @@ from bevjax.ops import multi_scale_deformable_attention
 from bevjax.ops.deformable import (
     _at_least_float32,
     _chunk_forward,
-    _corner_indices_and_weights,
     _gather_rows,
     _msda_chunked,
     _rows_and_chunks,
     _unchunked,
+    level_corners,
 )
 from experiments.benchmarks import torch_ops
 
@@ -109,15 +109,7 @@ def _packed_indices_and_weights(
     indices [bs, heads, nq, L*P*4] int32, weights [bs, heads, nq, L*P*4] float32.
     """
     bs, nq, heads, levels, points, _ = sampling_locations.shape
-    level_indices, level_weights = [], []
-    start = 0
-    for level, (height, width) in enumerate(spatial_shapes):
-        idx, w = _corner_indices_and_weights(sampling_locations[:, :, :, level], height, width)
-        level_indices.append(idx + start)
-        level_weights.append(w)
-        start += height * width
-    indices = jnp.stack(level_indices, axis=3)  # [bs, nq, heads, L, P, 4]
-    weights = jnp.stack(level_weights, axis=3)
+    indices, weights = level_corners(spatial_shapes, sampling_locations)  # [bs, nq, heads, L, P, 4]
     weights = weights * attention_weights.astype(weights.dtype)[..., None]
     indices = indices.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
     weights = weights.reshape(bs, nq, heads, levels * points * 4).transpose(0, 2, 1, 3)
