@@ -90,6 +90,12 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # ... and with velocity_detached, that branch's inputs are under stop_gradient: the
     # velocity loss trains the branch, not the BEV that detection reads.
     m.velocity_detached = False
+    # ... with a box branch: each centre cell regresses its box (offset of the centre in
+    # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
+    # regression heads). With query_init='heatmap' each query starts from its peak's box
+    # (the reference at the offset centre, the sizes and yaw as priors the decoder
+    # refines: Deformable DETR's two-stage proposals). Not in the paper.
+    m.heatmap_box = False
     # Object queries: 'learned' (the paper's table of Q queries and reference points) or
     # 'heatmap' (at the top-Q peaks of the heatmap head, which it needs; not in the paper).
     m.query_init = "learned"
@@ -235,6 +241,7 @@ def _train_config(preset: str) -> ml_collections.ConfigDict:
     t.loss.match_box_weight = 0.25
     t.loss.heatmap_weight = 1.0  # used only with config.model.heatmap_head
     t.loss.heatmap_velocity_weight = 1.0  # used only with config.model.heatmap_velocity
+    t.loss.heatmap_box_weight = 0.25  # used only with config.model.heatmap_box (CenterPoint)
     # Segmentation masks (config.model.seg_head), on every mask-decoder layer: sigmoid
     # focal (gamma 2, alpha 0.25, mean over cells) + dice, per class and example (our
     # choice: the paper's head was never released).
@@ -411,6 +418,11 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
         raise ValueError(
             "config.model.velocity_from_history feeds the history to the heatmap head's "
             "velocity branch: set config.model.heatmap_head, heatmap_velocity and temporal"
+        )
+    if m.get("heatmap_box", False) and not m.heatmap_head:
+        raise ValueError(
+            "config.model.heatmap_box is a branch of the heatmap head: set "
+            "config.model.heatmap_head=True"
         )
     if m.get("query_init", "learned") == "heatmap" and not m.heatmap_head:
         raise ValueError(
@@ -705,6 +717,7 @@ def apply_reference_switches(
     m.offsets_from = "query_and_history"
     m.heatmap_head = False
     m.heatmap_velocity = False
+    m.heatmap_box = False
     m.seg_head = False
     m.dropout = 0.1
     d.bev_frame = "lidar"

@@ -393,6 +393,61 @@ def heatmap_velocity_loss(
     return config.train.loss.heatmap_velocity_weight * total / jnp.maximum(count, 1.0)
 
 
+def heatmap_box_targets(
+    gt_boxes: jax.Array, gt_labels: jax.Array, bev_hw: tuple[int, int], pc_range
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The dense box targets at each GT centre's cell: gt_boxes [B, M, 9], gt_labels [B, M]
+    -> (cell [B, M] int32 flat index row * W + col, targets [B, M, 8] float32, present
+    [B, M] bool).
+
+    targets are the SPEC 3 code's first eight slots with (x, y) replaced by the centre's
+    offset inside its cell, in cells ([0, 1) each): (offset x, offset y, log w, log l, z,
+    log h, sin yaw, cos yaw). `DetectionHead` reads a prediction of this layout back into
+    a query's reference and priors.
+    """
+    width = int(bev_hw[1])
+    x0, y0 = float(pc_range[0]), float(pc_range[1])
+    boxes = gt_boxes.astype(jnp.float32)
+    col, row, present, (cell_x, cell_y) = _centre_cells(boxes, gt_labels, bev_hw, pc_range)
+    safe = jnp.where(present[..., None], boxes, 1.0)  # no log of a padding row's size
+    code = geometry.encode_boxes(safe)[..., :8]
+    offset = jnp.stack(
+        [(safe[..., 0] - x0) / cell_x - col, (safe[..., 1] - y0) / cell_y - row], axis=-1
+    )
+    targets = jnp.concatenate([offset, code[..., 2:]], axis=-1)
+    cell = jnp.where(present, row * width + col, 0).astype(jnp.int32)
+    return cell, targets, present
+
+
+def heatmap_box_loss(
+    box: jax.Array,
+    gt_boxes: jax.Array,
+    gt_labels: jax.Array,
+    config: ml_collections.ConfigDict,
+    *,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """L1 of the dense box code at each GT centre's cell (CenterPoint's regression heads:
+    offset, z, log sizes, sin / cos yaw), summed over the 8 slots and normalised by the
+    number of such boxes in the global batch.
+
+    box [B, H*W, 8] from `BEVHeatmapHead` (`heatmap_box_targets` layout); gt_boxes
+    [B, M, 9]; gt_labels [B, M]. Returns config.train.loss.heatmap_box_weight x the loss
+    (this device's share under pmap: psum it over `axis_name`).
+    """
+    m = config.model
+    cell, target, present = heatmap_box_targets(
+        gt_boxes, gt_labels, tuple(m.bev_hw), tuple(m.pc_range)
+    )
+    predicted = jnp.take_along_axis(box.astype(jnp.float32), cell[..., None], axis=1)
+    error = jnp.abs(predicted - target).sum(-1)
+    count = present.sum().astype(jnp.float32)
+    if axis_name is not None:
+        count = lax.psum(count, axis_name)
+    total = jnp.where(present, error, 0.0).sum()
+    return config.train.loss.heatmap_box_weight * total / jnp.maximum(count, 1.0)
+
+
 # ------------------------------------------------------------------------- segmentation
 def dice_loss(logits: jax.Array, targets: jax.Array, smooth: float = 1.0) -> jax.Array:
     """1 - (2 sum(p t) + smooth) / (sum(p) + sum(t) + smooth) over the last axis.

@@ -100,6 +100,7 @@ class BEVFormer(nn.Module, kw_only=True):
     heatmap_velocity: bool = False  # ... and a velocity per centre cell
     velocity_from_history: bool = False  # ... read from the current and the previous BEV
     velocity_detached: bool = False  # ... whose loss does not train the BEV
+    heatmap_box: bool = False  # ... and a box per centre cell (the queries' priors)
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)
     seg_classes: int = 5
@@ -192,7 +193,12 @@ class BEVFormer(nn.Module, kw_only=True):
         """The detection head alone: bev [B, H*W, C] -> (cls_logits, box_code)."""
         dense = self.heatmap(bev, tuple(self.bev_hw)) if self.heatmap_head else {}
         return self.head(
-            bev, tuple(self.bev_hw), not train, dense.get("logits"), dense.get("velocity")
+            bev,
+            tuple(self.bev_hw),
+            not train,
+            dense.get("logits"),
+            dense.get("velocity"),
+            dense.get("box"),
         )
 
     def __call__(
@@ -213,8 +219,8 @@ class BEVFormer(nn.Module, kw_only=True):
         Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
         'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32), and with
         `heatmap_head` 'bev_heatmap' [B, H*W, classes] logits (+ 'bev_velocity' [B, H*W, 2]
-        with `heatmap_velocity`), and with `seg_head` 'seg_logits' [L, B, S, H*W] (mask
-        logits per mask-decoder layer).
+        with `heatmap_velocity`, 'bev_box' [B, H*W, 8] with `heatmap_box`), and with
+        `seg_head` 'seg_logits' [L, B, S, H*W] (mask logits per mask-decoder layer).
         """
         deterministic = not train
         features = self.image_features(images, train)
@@ -232,8 +238,15 @@ class BEVFormer(nn.Module, kw_only=True):
                 outputs["bev_heatmap"] = dense["logits"]
                 if "velocity" in dense:
                     outputs["bev_velocity"] = dense["velocity"]
+                if "box" in dense:
+                    outputs["bev_box"] = dense["box"]
             cls_logits, box_code = self.head(
-                bev, tuple(self.bev_hw), deterministic, dense.get("logits"), dense.get("velocity")
+                bev,
+                tuple(self.bev_hw),
+                deterministic,
+                dense.get("logits"),
+                dense.get("velocity"),
+                dense.get("box"),
             )
             outputs["cls_logits"] = cls_logits
             outputs["box_code"] = box_code

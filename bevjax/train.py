@@ -437,6 +437,11 @@ def clip_loss(
             outputs["bev_velocity"], gt_boxes, gt_labels, config, axis_name=axis_name
         )
         loss = loss + aux["loss_heatmap_velocity"]
+    if "bev_box" in outputs:  # config.model.heatmap_box
+        aux["loss_heatmap_box"] = losses.heatmap_box_loss(
+            outputs["bev_box"], gt_boxes, gt_labels, config, axis_name=axis_name
+        )
+        loss = loss + aux["loss_heatmap_box"]
     if "seg_logits" in outputs:  # config.model.seg_head
         if "gt_seg" not in batch:
             raise ValueError(

@@ -324,6 +324,33 @@ def test_heatmap_velocity_loss_hand_computed(config):
     np.testing.assert_allclose(float(loss), weight * (4.0 + 1.0) / 2, rtol=1e-6)
 
 
+def test_heatmap_box_loss_hand_computed(config):
+    """Targets at the cells holding the centres: the centre's offset inside its cell, log
+    sizes, z, sin / cos yaw; the loss is the L1 sum over the 8 slots, averaged over the
+    boxes on the grid (padding and off-grid centres left out), and 0 at the targets."""
+    bev_h, bev_w = config.model.bev_hw
+    cell = 102.4 / bev_w
+    boxes = np.zeros((1, 3, 9), np.float32)
+    boxes[0, 0, :7] = (0.25 * cell, -9.75 * cell, -0.5, 2.0, 4.0, 1.5, 0.3)
+    boxes[0, 1, :7] = (60.0, 0.0, 0.0, 2.0, 4.0, 1.5, 0.0)  # off the grid
+    labels = np.array([[0, 0, -1]], np.int32)  # the last one is padding
+    flat, targets, present = losses.heatmap_box_targets(
+        jnp.asarray(boxes), jnp.asarray(labels), (bev_h, bev_w), config.model.pc_range
+    )
+    assert np.asarray(present).tolist() == [[True, False, False]]
+    assert int(flat[0, 0]) == 15 * bev_w + 25  # row 15 (y = -9.75 cells), col 25
+    want = (0.25, 0.25, np.log(2.0), np.log(4.0), -0.5, np.log(1.5), np.sin(0.3), np.cos(0.3))
+    np.testing.assert_allclose(np.asarray(targets)[0, 0], want, atol=1e-5)
+    box = np.zeros((1, bev_h * bev_w, 8), np.float32)
+    box[0, int(flat[0, 0])] = np.asarray(targets)[0, 0]
+    loss_of = jax.jit(lambda b: losses.heatmap_box_loss(b, boxes, labels, config))
+    assert float(loss_of(jnp.asarray(box))) < 1e-6
+    box[0, int(flat[0, 0]), 2] += 0.5  # log w off by 0.5
+    box[0, int(flat[0, 0]), 6] -= 0.25  # sin yaw off by 0.25
+    weight = config.train.loss.heatmap_box_weight
+    np.testing.assert_allclose(float(loss_of(jnp.asarray(box))), weight * 0.75, rtol=1e-5)
+
+
 def test_segmentation_loss_hand_computed(config):
     """Per layer, class and example: focal averaged over cells + dice (numpy, written out),
     then the mean over classes and examples, summed over layers."""

@@ -207,3 +207,42 @@ def test_detached_motion_velocity_does_not_train_the_bev():
     assert not np.asarray(g_bev).any() and not np.asarray(g_hist).any()
     assert np.asarray(g_params["motion_conv"]["kernel"]).any()
     assert np.asarray(jax.grad(part, argnums=2)("logits", params, bev, history)).any()
+
+
+def test_heatmap_box_prior_round_trips_the_gt_boxes():
+    """With the dense box branch's output equal to its targets and the decoder's
+    regression zeroed, every layer decodes exactly the GT box at each peak: the reference
+    sits at the regressed centre (cell + offset, z) and sizes and yaw are the priors."""
+    from bevjax import constants, geometry, losses
+    from bevjax.nn.heads import DetectionHead
+
+    h, w, c = 8, 8, 8
+    boxes = np.zeros((1, 3, 9), np.float32)
+    boxes[0, 0] = (3.1, -20.7, -0.4, 1.9, 4.6, 1.7, 0.6, 0.0, 0.0)
+    boxes[0, 1] = (-31.0, 14.2, 0.8, 0.7, 0.7, 1.8, -2.5, 0.0, 0.0)
+    boxes[0, 2] = (40.3, 40.9, -1.2, 2.5, 0.5, 1.0, 1.6, 0.0, 0.0)
+    labels = jnp.asarray([[0, 1, 2]], jnp.int32)
+    cell, targets, present = losses.heatmap_box_targets(
+        jnp.asarray(boxes), labels, (h, w), constants.PC_RANGE
+    )
+    assert bool(np.all(present))
+    box_map = np.zeros((1, h * w, 8), np.float32)
+    heat = np.full((1, h * w, 3), -4.0, np.float32)
+    for k, flat in enumerate(np.asarray(cell)[0]):
+        box_map[0, flat] = np.asarray(targets)[0, k]
+        heat[0, flat, k] = 5.0 - k
+    head = DetectionHead(
+        num_queries=3, embed_dims=c, num_heads=2, ffn_dims=16, num_decoder_layers=2,
+        num_classes=3, query_init="heatmap",
+    )  # fmt: skip
+    bev = jnp.asarray(np.random.default_rng(0).normal(size=(1, h * w, c)), jnp.float32)
+    args = (bev, (h, w), True, jnp.asarray(heat), None, jnp.asarray(box_map))
+    variables = head.init(jax.random.key(0), *args)
+    params = {
+        name: jax.tree.map(jnp.zeros_like, tree) if name.startswith("reg_branches") else tree
+        for name, tree in variables["params"].items()
+    }
+    _, code = head.apply({"params": params}, *args)  # [L, 1, Q, 10]
+    decoded = np.asarray(geometry.decode_boxes(code))
+    for layer in range(2):
+        np.testing.assert_allclose(decoded[layer, 0, :, :7], boxes[0, :, :7], atol=1e-4)

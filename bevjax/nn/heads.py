@@ -184,7 +184,10 @@ class DetectionHead(nn.Module, kw_only=True):
     of `heatmap` [B, H*W, classes] (`HeatmapQueries`) instead of the learned table, and
     where the heatmap head also gives `velocity` [B, H*W, 2] (m/s), each query's velocity
     is the dense velocity at its peak plus what its regression branch adds (CenterPoint's
-    velocity, refined by the decoder).
+    velocity, refined by the decoder). Likewise where it gives `box` [B, H*W, 8]
+    (`losses.heatmap_box_targets` layout): each query's reference sits at its peak's
+    regressed centre (offset in the cell, z) and its log sizes and sin / cos yaw are the
+    peak's plus what the regression branch adds (Deformable DETR's two-stage proposals).
     """
 
     num_queries: int = 900
@@ -207,10 +210,14 @@ class DetectionHead(nn.Module, kw_only=True):
         deterministic: bool = True,
         heatmap: jax.Array | None = None,
         velocity: jax.Array | None = None,
+        box: jax.Array | None = None,
     ):
         batch = bev.shape[0]
         c, q = self.embed_dims, self.num_queries
+        lo = jnp.asarray(self.pc_range[:3], jnp.float32)
+        extent = jnp.asarray(self.pc_range[3:], jnp.float32) - lo
         velocity_prior = None
+        box_prior = None  # [B, Q, 10] added to the regression's code slots
         if self.query_init == "heatmap":
             if heatmap is None:
                 raise ValueError("DetectionHead(query_init='heatmap') needs the heatmap logits")
@@ -225,6 +232,20 @@ class DetectionHead(nn.Module, kw_only=True):
                 velocity_prior = jnp.take_along_axis(
                     velocity.astype(jnp.float32), cells[..., None], axis=1
                 )  # [B, Q, 2]
+            if box is not None:
+                height, width = bev_hw
+                peak = jnp.take_along_axis(box.astype(jnp.float32), cells[..., None], axis=1)
+                col = (cells % width).astype(jnp.float32)
+                row = (cells // width).astype(jnp.float32)
+                xy = jnp.stack(
+                    [(col + peak[..., 0]) / width, (row + peak[..., 1]) / height], axis=-1
+                )
+                z = (peak[..., 4:5] - lo[2]) / extent[2]
+                reference = jnp.clip(jnp.concatenate([xy, z], -1), 0.0, 1.0)
+                zero = jnp.zeros_like(peak[..., :1])
+                box_prior = jnp.concatenate(
+                    [zero, zero, peak[..., 2:4], zero, peak[..., 5:8], zero, zero], axis=-1
+                )
         else:
             table = self.param("query_embedding", nn.initializers.normal(1.0), (q, 2 * c))
             query_pos = jnp.broadcast_to(table[None, :, :c], (batch, q, c)).astype(self.dtype)
@@ -237,8 +258,6 @@ class DetectionHead(nn.Module, kw_only=True):
             )(table[:, :c])
             reference = jnp.broadcast_to(jax.nn.sigmoid(reference)[None], (batch, q, 3))
 
-        lo = jnp.asarray(self.pc_range[:3], jnp.float32)
-        extent = jnp.asarray(self.pc_range[3:], jnp.float32) - lo
         all_logits, all_codes = [], []
         for layer in range(self.num_decoder_layers):
             query = DecoderLayer(
@@ -260,6 +279,8 @@ class DetectionHead(nn.Module, kw_only=True):
                 embed_dims=c, code_size=10, dtype=self.dtype, name=f"reg_branches_{layer}"
             )(query)
             code = code.astype(jnp.float32)
+            if box_prior is not None:
+                code = code + box_prior
             # Refine in logit space: code slots (0, 1) move (x, y), slot 4 moves z.
             centre_logit = jnp.stack([code[..., 0], code[..., 1], code[..., 4]], -1)
             centre = jax.nn.sigmoid(centre_logit + inverse_sigmoid(reference))  # [B, Q, 3]
@@ -283,7 +304,8 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     and optionally each centre cell's velocity.
 
     bev [B, H*W, C] (flat index = row * W + col) -> {'logits': [B, H*W, num_classes],
-    'velocity': [B, H*W, 2] (m/s, BEV frame; with `velocity`)}, float32. Each output is
+    'velocity': [B, H*W, 2] (m/s, BEV frame; with `velocity`), 'box': [B, H*W, 8] (with
+    `heatmap_box`: `losses.heatmap_box_targets` layout)}, float32. Each output is
     its own 3x3 conv -> ReLU -> 1x1 conv branch (CenterPoint's separate heads), trained by
     `losses.heatmap_loss` and `losses.heatmap_velocity_loss`. It gives every BEV cell a
     target from the first step, where the DETR head's one-to-one matching supervises only
@@ -299,6 +321,8 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     # The velocity branch's inputs under stop_gradient: its loss then trains the branch
     # only, not the BEV the detection reads.
     velocity_detached: bool = False
+    # A box per centre cell (`losses.heatmap_box_targets` layout), the queries' priors.
+    heatmap_box: bool = False
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
@@ -352,6 +376,13 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             outputs["velocity"] = y.reshape(batch, cells, 2).astype(jnp.float32)
         elif self.heatmap_velocity:
             outputs["velocity"] = branch("velocity", "velocity_conv", 2)
+        if self.heatmap_box:
+            # Offsets start at the cell's centre, the rest at 0 (1 m sizes, no yaw).
+            def box_bias(key, shape, dtype=jnp.float32):
+                del key
+                return jnp.zeros(shape, dtype).at[:2].set(0.5)
+
+            outputs["box"] = branch("box", "box_conv", 8, box_bias)
         return outputs
 
 

@@ -16,8 +16,8 @@ The implementation walks the (batch, query) rows in fixed-size chunks so memory 
 inputs + outputs + one chunk, forward and backward (custom VJP: the value gradient is a
 chunked scatter-add). Where all corner indices and weights fit PRECOMPUTE_BYTES they are
 computed once before the loop and the forward sums single-row gathers without storing
-them (3x less CPU time on the tiny TSA shape; CPU only for now); beyond that, and on
-accelerators, each chunk computes its own.
+them (3x less CPU time on the tiny TSA shape, 2x on base SCA; CPU only for now); beyond
+that, and on accelerators, each chunk computes its own.
 `bilinear_sample` is its one-level, one-head, one-point case. The
 unchunked layouts it was measured against (one gather vs four, vmap vs lax.map over heads,
 autodiff through a rematerialised scan) live in `experiments/benchmarks/ops.py`.
@@ -317,11 +317,12 @@ _msda_chunked.defvjp(_msda_chunked_fwd, _msda_chunked_bwd)
 
 # ------------------------------------------------- precomputed corners, unrolled gathers
 #
-# Where the corner indices and weights of all points fit PRECOMPUTE_BYTES (the tiny and
-# small shapes, TSA, the decoder, the BEV warp) they are computed once, vectorised, before
-# the chunk loop, and the loop only gathers. Two things made the in-loop form slow on CPU
-# (measured in the XLA CPU profile of the tiny TSA shape, issue 16): XLA fuses the index
-# arithmetic into the gather, so it is recomputed for every one of the dh floats of a row;
+# Where the corner indices and weights of all points fit PRECOMPUTE_BYTES (every shape of
+# the presets: tiny to base SCA and TSA, the decoder, the BEV warp) they are computed
+# once, vectorised, before the chunk loop, and the loop only gathers. Two things made the
+# in-loop form slow on CPU (measured in the XLA CPU profile of the tiny TSA shape, issue
+# 16): XLA fuses the index arithmetic into the gather, so it is recomputed for every one
+# of the dh floats of a row;
 # and the gathered rows [r, heads, K, dh] are written out and read back by a batched dot.
 # Here the forward sums K = L*P*4 single-row gathers weighted in one elementwise loop, so
 # no gathered row is ever stored (K is at most UNROLL_MAX; wider ops keep the dot). The
@@ -330,9 +331,12 @@ _msda_chunked.defvjp(_msda_chunked_fwd, _msda_chunked_bwd)
 # the four corners written out: XLA CPU's fused reduce over a minor axis of size 4 ran at
 # a fraction of memory speed there. Measured on CPU only: on accelerators (budget 0 until
 # measured there) the per-chunk form stays, where recomputing an index is cheap.
+# The CPU budget admits base SCA (6 x 10000 x 8 x 4 x 8 x 4 corners, 491 MiB; its op plans
+# 1.35 GiB against 0.42 GiB per-chunk) and UNROLL_MAX its K = 128: base SCA forward 3.1 s
+# against 5.3-7.2 s per-chunk and 8.3 s for torch grid_sample (issue 16, 2-core CPU).
 PRECOMPUTE_BYTES: int | None = None
-_PRECOMPUTE_BYTES_BY_BACKEND = {"cpu": 2**28}
-UNROLL_MAX = 32
+_PRECOMPUTE_BYTES_BY_BACKEND = {"cpu": 2**30}
+UNROLL_MAX = 128
 
 
 def _precomputable(value_shape, sampling_shape) -> bool:
