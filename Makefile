@@ -40,15 +40,19 @@ format: $(STAMP)
 	$(PY) -m ruff check --fix bevjax experiments scripts tests
 
 # The issue-16 numbers, each section a program of experiments/benchmarks (CPU sizes; the GPU
-# ones are scripts/gpu_check.py): the deformable op at the tiny shapes with the torch
-# grid_sample side by side, the tiny head against the official PyTorch head (both need
-# torch: the `bench` extra or ../shared/reference/setup.sh's venv; each prints a skip line
-# without it), and peak host memory of the demo's training process and a base forward.
+# ones are scripts/gpu_check.py): the deformable op at the tiny and base shapes with the
+# torch grid_sample side by side (base: one run per round, seconds each), the tiny head
+# against the official PyTorch head at BEV 50 and 200 (both need torch: the `bench` extra
+# or ../shared/reference/setup.sh's venv; each prints a skip line without it), and peak
+# host memory of the demo's training process and a base forward. About 25 min on 2 cores.
 bench: $(STAMP)
-	@echo "== deformable attention op (bevjax vs torch grid_sample) =="
+	@echo "== deformable attention op, tiny shapes (bevjax vs torch grid_sample) =="
 	$(PY) -m experiments.benchmarks.ops --ops_shapes=tiny --ops_reps=5
-	@echo "== tiny head vs the official PyTorch head (CPU) =="
+	@echo "== deformable attention op, base shapes (library path only) =="
+	$(PY) -m experiments.benchmarks.ops --ops_shapes=base --ops_impls=chunked --ops_reps=1 --ops_rounds=2
+	@echo "== tiny head vs the official PyTorch head (CPU), BEV 50 and BEV 200 =="
 	$(PY) -m experiments.benchmarks.head
+	$(PY) -m experiments.benchmarks.head --head_bev=200
 	@echo "== peak host memory =="
 	$(PY) -m experiments.benchmarks.memory
 

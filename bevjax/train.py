@@ -401,7 +401,7 @@ def _all_finite(tree: PyTree) -> jax.Array:
 
 
 # Losses of the optional heads, reported next to loss_cls / loss_box when present.
-_AUX_LOSSES = ("loss_heatmap", "loss_heatmap_velocity", "loss_seg")
+_AUX_LOSSES = ("loss_heatmap", "loss_heatmap_velocity", "loss_heatmap_box", "loss_seg")
 # Counts of what a static limit dropped in the trained frames of the (global) batch.
 _LIMIT_COUNTS = ("sca_overflow", "gt_truncated")
 

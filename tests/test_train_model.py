@@ -37,6 +37,7 @@ def tiny_nano_config():
         grid_mask_prob=0.7,
         heatmap_head=True,  # its losses are normalised over the global batch too
         heatmap_velocity=True,
+        heatmap_box=True,
         seg_head=True,  # its loss is a mean over the global batch
         seg_layers=1,
     )
