@@ -216,8 +216,7 @@ class DetectionHead(nn.Module, kw_only=True):
         c, q = self.embed_dims, self.num_queries
         lo = jnp.asarray(self.pc_range[:3], jnp.float32)
         extent = jnp.asarray(self.pc_range[3:], jnp.float32) - lo
-        velocity_prior = None
-        box_prior = None  # [B, Q, 10] added to the regression's code slots
+        prior = None  # [B, Q, 10] the peaks' dense outputs, added to the regression's code
         if self.query_init == "heatmap":
             if heatmap is None:
                 raise ValueError("DetectionHead(query_init='heatmap') needs the heatmap logits")
@@ -228,24 +227,20 @@ class DetectionHead(nn.Module, kw_only=True):
                 dtype=self.dtype,
                 name="heatmap_queries",
             )(bev, heatmap, bev_hw)
+            prior = jnp.zeros((batch, q, 10), jnp.float32)
             if velocity is not None:
-                velocity_prior = jnp.take_along_axis(
-                    velocity.astype(jnp.float32), cells[..., None], axis=1
-                )  # [B, Q, 2]
+                at_peak = jnp.take_along_axis(velocity.astype(jnp.float32), cells[..., None], 1)
+                prior = prior.at[..., 8:10].set(at_peak)
             if box is not None:
-                height, width = bev_hw
                 peak = jnp.take_along_axis(box.astype(jnp.float32), cells[..., None], axis=1)
-                col = (cells % width).astype(jnp.float32)
-                row = (cells // width).astype(jnp.float32)
-                xy = jnp.stack(
-                    [(col + peak[..., 0]) / width, (row + peak[..., 1]) / height], axis=-1
-                )
+                # The reference's (x, y) is the cell's centre: move it to the offset.
+                height, width = bev_hw
+                cell_size = jnp.asarray([[[1.0 / width, 1.0 / height]]], jnp.float32)
+                xy = reference[..., :2] + (peak[..., :2] - 0.5) * cell_size
                 z = (peak[..., 4:5] - lo[2]) / extent[2]
                 reference = jnp.clip(jnp.concatenate([xy, z], -1), 0.0, 1.0)
-                zero = jnp.zeros_like(peak[..., :1])
-                box_prior = jnp.concatenate(
-                    [zero, zero, peak[..., 2:4], zero, peak[..., 5:8], zero, zero], axis=-1
-                )
+                sizes_and_yaw = [2, 3, 5, 6, 7]  # log w, log l, log h, sin, cos
+                prior = prior.at[..., sizes_and_yaw].set(peak[..., sizes_and_yaw])
         else:
             table = self.param("query_embedding", nn.initializers.normal(1.0), (q, 2 * c))
             query_pos = jnp.broadcast_to(table[None, :, :c], (batch, q, c)).astype(self.dtype)
@@ -279,15 +274,14 @@ class DetectionHead(nn.Module, kw_only=True):
                 embed_dims=c, code_size=10, dtype=self.dtype, name=f"reg_branches_{layer}"
             )(query)
             code = code.astype(jnp.float32)
-            if box_prior is not None:
-                code = code + box_prior
+            if prior is not None:
+                code = code + prior
             # Refine in logit space: code slots (0, 1) move (x, y), slot 4 moves z.
             centre_logit = jnp.stack([code[..., 0], code[..., 1], code[..., 4]], -1)
             centre = jax.nn.sigmoid(centre_logit + inverse_sigmoid(reference))  # [B, Q, 3]
             metres = centre * extent[None, None, :] + lo[None, None, :]
-            speed = code[..., 8:10] if velocity_prior is None else code[..., 8:10] + velocity_prior
             code = jnp.concatenate(
-                [metres[..., :2], code[..., 2:4], metres[..., 2:3], code[..., 5:8], speed], axis=-1
+                [metres[..., :2], code[..., 2:4], metres[..., 2:3], code[..., 5:10]], axis=-1
             )
             all_logits.append(logits.astype(jnp.float32))
             all_codes.append(code)
@@ -307,11 +301,11 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     'velocity': [B, H*W, 2] (m/s, BEV frame; with `velocity`), 'box': [B, H*W, 8] (with
     `heatmap_box`: `losses.heatmap_box_targets` layout)}, float32. Each output is
     its own 3x3 conv -> ReLU -> 1x1 conv branch (CenterPoint's separate heads), trained by
-    `losses.heatmap_loss` and `losses.heatmap_velocity_loss`. It gives every BEV cell a
-    target from the first step, where the DETR head's one-to-one matching supervises only
-    ~one query per object; it speeds up early training of small models (the nano demo)
-    and is off in the paper presets. The velocity branch makes the BEV itself carry
-    motion, which only the history can show.
+    `losses.heatmap_loss`, `losses.heatmap_velocity_loss` and `losses.heatmap_box_loss`.
+    It gives every BEV cell a target from the first step, where the DETR head's one-to-one
+    matching supervises only ~one query per object; it speeds up early training of small
+    models (the nano demo) and is off in the paper presets. The velocity branch makes the
+    BEV itself carry motion, which only the history can show.
     """
 
     num_classes: int = 10
