@@ -90,6 +90,10 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # ... and with velocity_detached, that branch's inputs are under stop_gradient: the
     # velocity loss trains the branch, not the BEV that detection reads.
     m.velocity_detached = False
+    # ... and with velocity_correlation, that branch also reads a local correlation volume
+    # of the two maps (+-3 cells) and its soft-argmax displacement: the motion as a
+    # matching cost (FlowNet / RAFT) instead of something the convs must learn to compare.
+    m.velocity_correlation = False
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
     # regression heads). With query_init='heatmap' each query starts from its peak's box
@@ -411,6 +415,11 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
         raise ValueError(
             "config.model.velocity_detached applies to the history-reading velocity branch: "
             "set config.model.velocity_from_history=True"
+        )
+    if m.get("velocity_correlation", False) and not m.get("velocity_from_history", False):
+        raise ValueError(
+            "config.model.velocity_correlation applies to the history-reading velocity "
+            "branch: set config.model.velocity_from_history=True"
         )
     if m.get("velocity_from_history", False) and not (
         m.heatmap_head and m.heatmap_velocity and m.temporal

@@ -100,6 +100,7 @@ class BEVFormer(nn.Module, kw_only=True):
     heatmap_velocity: bool = False  # ... and a velocity per centre cell
     velocity_from_history: bool = False  # ... read from the current and the previous BEV
     velocity_detached: bool = False  # ... whose loss does not train the BEV
+    velocity_correlation: bool = False  # ... which also reads the two maps' correlation
     heatmap_box: bool = False  # ... and a box per centre cell (the queries' priors)
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)

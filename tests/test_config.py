@@ -61,6 +61,7 @@ def test_modules_take_keyword_fields_only():
         ({"model.query_init": "heatmap"}, "heatmap_head=True"),
         ({"model.velocity_from_history": True}, "heatmap_velocity and temporal"),
         ({"model.velocity_detached": True}, "velocity_from_history=True"),
+        ({"model.velocity_correlation": True}, "velocity_from_history=True"),
         ({"model.heatmap_box": True}, "branch of the heatmap head"),
     ],
 )

@@ -246,3 +246,65 @@ def test_heatmap_box_prior_round_trips_the_gt_boxes():
     decoded = np.asarray(geometry.decode_boxes(code))
     for layer in range(2):
         np.testing.assert_allclose(decoded[layer, 0, :, :7], boxes[0, :, :7], atol=1e-4)
+
+
+def test_bev_correlation_peaks_at_the_displacement():
+    """A map that moved by (dy, dx) cells matches itself best in channel (dy, dx) of the
+    correlation volume, at every cell whose source is inside the map; the soft-argmax of a
+    sharpened volume recovers the displacement, and a zero history gives displacement 0."""
+    from bevjax.nn.heads import bev_correlation, soft_argmax_displacement
+
+    radius, h, w = 3, 12, 10
+    rng = np.random.default_rng(0)
+    previous = rng.normal(size=(2, h, w, 64)).astype(np.float32)
+    moves = [(1, -2), (-3, 0)]  # per example: rows, columns
+    current = np.zeros_like(previous)
+    for b, (dy, dx) in enumerate(moves):
+        current[b] = np.roll(previous[b], (dy, dx), axis=(0, 1))
+    cost = np.asarray(bev_correlation(jnp.asarray(current), jnp.asarray(previous), radius))
+    assert cost.shape == (2, h, w, (2 * radius + 1) ** 2)
+    for b, (dy, dx) in enumerate(moves):
+        expected = (dy + radius) * (2 * radius + 1) + (dx + radius)
+        # cells whose source (i - dy, j - dx) lies inside the map (no wrap-around)
+        inside = cost[b, max(dy, 0) : h + min(dy, 0), max(dx, 0) : w + min(dx, 0)]
+        assert (inside.argmax(-1) == expected).all()
+        np.testing.assert_allclose(
+            inside[..., expected], (current[b] ** 2).sum(-1)[max(dy, 0) : h + min(dy, 0),
+            max(dx, 0) : w + min(dx, 0)] / 8.0, rtol=1e-5)  # fmt: skip
+        displacement = np.asarray(soft_argmax_displacement(jnp.asarray(inside) * 10.0, radius))
+        np.testing.assert_allclose(displacement, np.broadcast_to([dy, dx], displacement.shape),
+                                   atol=1e-4)  # fmt: skip
+    # a hand-computed cell: channel (0, 1) at (0, 0) reads previous[0, -1], outside: zero
+    np.testing.assert_array_equal(cost[:, 0, 0, radius * (2 * radius + 1) + radius + 1], 0.0)
+    none = soft_argmax_displacement(
+        bev_correlation(jnp.asarray(current), jnp.zeros_like(previous), radius), radius
+    )
+    np.testing.assert_allclose(np.asarray(none), 0.0, atol=1e-6)  # uniform weights
+
+
+def test_correlation_velocity_branch_reads_the_history_locally():
+    """`velocity_correlation` adds the correlation volume to the history-reading branch:
+    the velocity still changes only within +-3 cells of a poked history cell plus the
+    branch's own +-3 (correlation radius 3, then the +-3 of the convs), the logits not at
+    all, and no history equals a zero history."""
+    from bevjax.nn.heads import BEVHeatmapHead
+
+    h, w, c = 15, 15, 4
+    head = BEVHeatmapHead(num_classes=2, embed_dims=c, heatmap_velocity=True,
+                          velocity_from_history=True, velocity_correlation=True)  # fmt: skip
+    rng = np.random.default_rng(1)
+    bev = jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32)
+    history = jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32)
+    variables = head.init(jax.random.key(0), bev, (h, w), history)
+    assert variables["params"]["motion_key"]["kernel"].shape == (c, 32)
+    out = head.apply(variables, bev, (h, w), history)
+    poked = history.at[0, 7 * w + 7].add(10.0)
+    moved = head.apply(variables, bev, (h, w), poked)
+    np.testing.assert_array_equal(moved["logits"], out["logits"])
+    changed = np.abs(np.asarray(moved["velocity"] - out["velocity"])).max(-1) > 1e-6
+    rows, cols = np.nonzero(changed[0].reshape(h, w))
+    assert changed[0].any() and not changed[1].any()
+    assert np.abs(rows - 7).max() == 6 and np.abs(cols - 7).max() <= 6
+    none = head.apply(variables, bev, (h, w), None)
+    zero = head.apply(variables, bev, (h, w), jnp.zeros_like(history))
+    np.testing.assert_array_equal(none["velocity"], zero["velocity"])

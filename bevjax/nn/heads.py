@@ -293,6 +293,49 @@ class DetectionHead(nn.Module, kw_only=True):
 HEATMAP_BIAS_INIT = -2.19
 
 
+# The correlation of the history-reading velocity branch: displacements up to 3 cells each
+# way (a 12 m/s object between 0.5 s keyframes on the nano grid's 2.05 m cells), keys of
+# 32 channels.
+MOTION_RADIUS = 3
+MOTION_KEY_DIMS = 32
+
+
+def bev_correlation(current: jax.Array, previous: jax.Array, radius: int) -> jax.Array:
+    """Local correlation volume of two BEV maps (FlowNet / RAFT's matching cost).
+
+    current, previous [B, H, W, D] -> cost [B, H, W, (2r+1)^2] float32: channel
+    k = (dy + r) * (2r + 1) + (dx + r) holds <current[i, j], previous[i - dy, j - dx]> /
+    sqrt(D), i.e. how well cell (i, j) now matches the cell it would have come from had it
+    moved by (dy, dx) cells (rows, columns) since the previous map; zero outside the map.
+    """
+    _, height, width, dims = current.shape
+    if previous.shape != current.shape:
+        raise ValueError(f"previous {previous.shape} must have current's shape {current.shape}")
+    padded = jnp.pad(previous, ((0, 0), (radius, radius), (radius, radius), (0, 0)))
+    span = 2 * radius + 1
+    costs = []
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            source = padded[
+                :, radius - dy : radius - dy + height, radius - dx : radius - dx + width
+            ]
+            costs.append(
+                jnp.einsum("bhwd,bhwd->bhw", current, source, preferred_element_type=jnp.float32)
+            )
+    assert len(costs) == span * span
+    return jnp.stack(costs, axis=-1) / np.sqrt(dims)
+
+
+def soft_argmax_displacement(cost: jax.Array, radius: int) -> jax.Array:
+    """cost [B, H, W, (2r+1)^2] (`bev_correlation` layout) -> [B, H, W, 2] (dy, dx) in
+    cells: the displacement expected under softmax(cost), sub-cell; 0 where the costs are
+    equal (e.g. no history)."""
+    steps = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    offsets = jnp.stack(jnp.meshgrid(steps, steps, indexing="ij"), axis=-1).reshape(-1, 2)
+    weights = jax.nn.softmax(cost.astype(jnp.float32), axis=-1)
+    return (weights @ offsets).astype(cost.dtype)
+
+
 class BEVHeatmapHead(nn.Module, kw_only=True):
     """Auxiliary dense head (not in the paper): per-class object-centre logits on the BEV,
     and optionally each centre cell's velocity.
@@ -315,6 +358,9 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     # The velocity branch's inputs under stop_gradient: its loss then trains the branch
     # only, not the BEV the detection reads.
     velocity_detached: bool = False
+    # The history-reading branch also gets a local correlation volume between the two maps
+    # and its soft-argmax displacement (`bev_correlation`): motion as a matching cost.
+    velocity_correlation: bool = False
     # A box per centre cell (`losses.heatmap_box_targets` layout), the queries' priors.
     heatmap_box: bool = False
     dtype: jnp.dtype = jnp.float32
@@ -354,7 +400,15 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             # 3x3 conv of dilation 2: a receptive field of +-3 cells, the displacement of a
             # 12 m/s object between 0.5 s keyframes on the nano grid (2.05 m cells).
             previous = jnp.zeros_like(x) if history is None else history.reshape(x.shape)
-            y = jnp.concatenate([x, previous.astype(self.dtype)], axis=-1)
+            previous = previous.astype(self.dtype)
+            y = jnp.concatenate([x, previous], axis=-1)
+            if self.velocity_correlation:
+                # One projection for both maps, no bias: a zero history matches nothing.
+                key = nn.Dense(MOTION_KEY_DIMS, use_bias=False, dtype=self.dtype, name="motion_key")
+                cost = bev_correlation(key(x), key(previous), MOTION_RADIUS)
+                y = jnp.concatenate(
+                    [y, cost, soft_argmax_displacement(cost, MOTION_RADIUS)], axis=-1
+                )
             if self.velocity_detached:
                 y = jax.lax.stop_gradient(y)
             y = nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name="motion_conv")(y)
