@@ -54,23 +54,31 @@ def _define_flags() -> None:
     flags.DEFINE_multi_string("set", [], "KEY=VALUE config override for both models.")
 
 
+# Model switches that only a temporal model can have (they read the previous BEV).
+HISTORY_SWITCHES = ("velocity_from_history", "velocity_detached", "velocity_correlation")
+
 VARIANTS = ("temporal", "temporal_history_zeroed", "temporal_velocity_zeroed", "static")
 
 
 def variant_configs(
     preset: str, steps: int, seed: int, overrides: Mapping[str, Any] | None = None
 ) -> dict[str, ml_collections.ConfigDict]:
-    """{'temporal', 'static'}: the synthetic preset with `steps` and `seed`, identical
-    but for the history (static: temporal=False, clips of one frame)."""
+    """{'temporal', 'static'}: the synthetic preset with `steps` and `seed` and the
+    overrides, identical but for the history (static: temporal=False, clips of one frame,
+    `HISTORY_SWITCHES` off)."""
     configs = {}
     for name in ("temporal", "static"):
         config = config_lib.synthetic_config(preset, steps=steps)
         config.seed = int(seed)
         config.train.checkpoint_every = max(steps // 2, 1)
+        config_lib.apply_overrides(config, overrides or {})
         if name == "static":
             config.model.temporal = False
             config.train.clip_length = 1
-        config_lib.apply_overrides(config, overrides or {})
+            # The switches that read the history have nothing to read: the static model
+            # keeps the rest (e.g. the dense velocity branch on its BEV alone).
+            for switch in HISTORY_SWITCHES:
+                config.model[switch] = False
         configs[name] = config
     return configs
 

@@ -6,6 +6,7 @@ import os
 
 import pytest
 
+from bevjax import config as config_lib
 from experiments import temporal_gain
 
 
@@ -51,3 +52,21 @@ def test_static_model_is_built_without_history():
     assert configs["static"].train.clip_length == 1
     assert configs["temporal"].model.temporal and configs["temporal"].train.clip_length == 2
     assert configs["static"].seed == configs["temporal"].seed == 5
+
+
+def test_history_switches_stay_off_in_the_static_model():
+    """Overrides reach both models, but the switches that read the history only the
+    temporal one; the static model keeps the rest (its own dense velocity branch), and
+    both configs validate."""
+    overrides = {
+        "model.heatmap_velocity": True,
+        "model.velocity_from_history": True,
+        "model.velocity_correlation": True,
+    }
+    configs = temporal_gain.variant_configs("smoke", 3, seed=0, overrides=overrides)
+    static, temporal = configs["static"].model, configs["temporal"].model
+    assert temporal.velocity_from_history and temporal.velocity_correlation
+    assert not static.velocity_from_history and not static.velocity_correlation
+    assert static.heatmap_velocity and temporal.heatmap_velocity
+    for config in configs.values():
+        config_lib.validate(config)
