@@ -245,6 +245,8 @@ def _train_config(preset: str) -> ml_collections.ConfigDict:
     t.loss.match_box_weight = 0.25
     t.loss.heatmap_weight = 1.0  # used only with config.model.heatmap_head
     t.loss.heatmap_velocity_weight = 1.0  # used only with config.model.heatmap_velocity
+    # ... over the cells within this many of each GT centre's cell (0: that cell only)
+    t.loss.heatmap_velocity_radius = 0
     t.loss.heatmap_box_weight = 0.25  # used only with config.model.heatmap_box (CenterPoint)
     # Segmentation masks (config.model.seg_head), on every mask-decoder layer: sigmoid
     # focal (gamma 2, alpha 0.25, mean over cells) + dice, per class and example (our
@@ -508,6 +510,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
     _size("data.image_hw", d.image_hw)
     _size("data.resize_hw", d.resize_hw, allow_empty=True)
     _positive_int("train.clip_length", config.train.clip_length)
+    radius = config.train.loss.get("heatmap_velocity_radius", 0)
+    if isinstance(radius, bool) or not isinstance(radius, numbers.Integral) or radius < 0:
+        raise ValueError(
+            f"config.train.loss.heatmap_velocity_radius must be an integer >= 0, got {radius!r}"
+        )
     data_hw, model_hw = tuple(d.image_hw), tuple(m.image_hw)
     if data_hw != model_hw:
         raise ValueError(

@@ -371,7 +371,10 @@ def heatmap_velocity_loss(
     axis_name: str | None = None,
 ) -> jax.Array:
     """L1 of the dense velocity at each GT centre's cell (CenterPoint's regression at the
-    heatmap peaks), normalised by the number of such boxes in the global batch.
+    heatmap peaks), normalised by the number of (box, cell) terms in the global batch.
+    With config.train.loss.heatmap_velocity_radius = r > 0, every cell within r of the
+    centre's (a (2r + 1)^2 square, cut at the grid's edge) takes the box's velocity too: a
+    detection whose peak lands a cell off its object then still reads a trained velocity.
 
     velocity [B, H*W, 2] from `BEVHeatmapHead`; gt_boxes [B, M, 9] (vx, vy in the BEV
     frame, NaN where unknown: those boxes are left out); gt_labels [B, M].
@@ -379,17 +382,26 @@ def heatmap_velocity_loss(
     under pmap: psum it over `axis_name`).
     """
     m = config.model
-    width = int(m.bev_hw[1])
-    col, row, present, _ = _centre_cells(gt_boxes, gt_labels, tuple(m.bev_hw), m.pc_range)
+    height, width = (int(v) for v in m.bev_hw)
+    radius = int(config.train.loss.get("heatmap_velocity_radius", 0))
+    col, row, present, _ = _centre_cells(gt_boxes, gt_labels, (height, width), m.pc_range)
     target = gt_boxes[..., 7:9].astype(jnp.float32)
     counted = present & jnp.all(jnp.isfinite(target), -1)  # [B, M]
-    cell = jnp.where(counted, row * width + col, 0).astype(jnp.int32)
-    predicted = jnp.take_along_axis(velocity.astype(jnp.float32), cell[..., None], axis=1)
-    error = jnp.abs(predicted - jnp.where(counted[..., None], target, 0.0)).sum(-1)
-    count = counted.sum().astype(jnp.float32)
+    steps = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    d_row, d_col = (a.reshape(-1) for a in jnp.meshgrid(steps, steps, indexing="ij"))
+    rows = row[..., None] + d_row[None, None]  # [B, M, S]
+    cols = col[..., None] + d_col[None, None]
+    used = counted[..., None] & (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
+    cell = jnp.where(used, rows * width + cols, 0).astype(jnp.int32)
+    batch, boxes, spots = cell.shape
+    predicted = jnp.take_along_axis(
+        velocity.astype(jnp.float32), cell.reshape(batch, boxes * spots, 1), axis=1
+    ).reshape(batch, boxes, spots, 2)
+    error = jnp.abs(predicted - jnp.where(counted[..., None], target, 0.0)[:, :, None]).sum(-1)
+    count = used.sum().astype(jnp.float32)
     if axis_name is not None:
         count = lax.psum(count, axis_name)
-    total = jnp.where(counted, error, 0.0).sum()
+    total = jnp.where(used, error, 0.0).sum()
     return config.train.loss.heatmap_velocity_weight * total / jnp.maximum(count, 1.0)
 
 

@@ -324,6 +324,29 @@ def test_heatmap_velocity_loss_hand_computed(config):
     np.testing.assert_allclose(float(loss), weight * (4.0 + 1.0) / 2, rtol=1e-6)
 
 
+def test_heatmap_velocity_loss_radius_hand_computed(config):
+    """heatmap_velocity_radius=1: the 3x3 cells around each centre cell take its velocity,
+    cut at the grid's edge, and the loss averages over those (box, cell) terms."""
+    config = config.copy_and_resolve_references()
+    config.train.loss.heatmap_velocity_radius = 1
+    bev_h, bev_w = config.model.bev_hw
+    cell = 102.4 / bev_w
+    velocity = np.zeros((1, bev_h * bev_w, 2), np.float32)
+    velocity[0, 25 * bev_w + 25] = (3.0, -1.0)  # the centre cell of box 0
+    boxes = np.zeros((1, 2, 9), np.float32)
+    boxes[0, :, 3:6] = (2.0, 4.0, 1.5)
+    boxes[0, 0, :2], boxes[0, 0, 7:9] = (0.5 * cell, 0.5 * cell), (1.0, 1.0)
+    # box 1 in the corner cell (row 0, col 0): 4 of its 9 cells are on the grid
+    boxes[0, 1, :2], boxes[0, 1, 7:9] = (-51.2 + 0.5 * cell, -51.2 + 0.5 * cell), (0.5, 0.0)
+    labels = np.array([[0, 0]], np.int32)
+    loss = losses.heatmap_velocity_loss(
+        jnp.asarray(velocity), jnp.asarray(boxes), jnp.asarray(labels), config
+    )
+    # box 0: centre |3 - 1| + |-1 - 1| = 4, eight neighbours 2 each; box 1: 4 x 0.5
+    weight = config.train.loss.heatmap_velocity_weight
+    np.testing.assert_allclose(float(loss), weight * (4.0 + 8 * 2.0 + 4 * 0.5) / 13, rtol=1e-6)
+
+
 def test_heatmap_box_loss_hand_computed(config):
     """Targets at the cells holding the centres: the centre's offset inside its cell, log
     sizes, z, sin / cos yaw; the loss is the L1 sum over the 8 slots, averaged over the
