@@ -607,6 +607,13 @@ def synthetic_config(
     # decoder then starts next to the objects and only refines (temporal nano, 1200
     # steps, seed 0: NDS 0.117 / mAP 0.079 against 0.077 / 0.026; docs/temporal_gain.md).
     m.query_init = "heatmap"
+    # The velocity: a dense velocity branch on the heatmap head, from which each query
+    # starts; in the temporal model it reads the current and the aligned previous BEV and
+    # their correlation volume (the motion as a matching cost). Temporal nano, 1200 steps,
+    # 3 seeds: mAVE 2.05 against 3.21 with the velocities zeroed and 2.67 with the history
+    # zeroed, NDS 0.119 against 0.099 for the static model (docs/temporal_gain.md, round 5).
+    m.heatmap_velocity = True
+    m.velocity_from_history = m.velocity_correlation = m.temporal
     # Detection and map segmentation trained jointly (paper Table 4; the world has BEV
     # masks). Temporal nano, 1200 steps, one run each: NDS 0.077 / mAP 0.035 with the
     # head against 0.066 / 0.021 without.
