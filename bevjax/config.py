@@ -85,7 +85,8 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # ... whose branch also reads the aligned previous BEV, concatenated with the current
     # one (BEVDet4D's adjacent-frame fusion, at the velocity branch only; not in the
     # paper): the motion is then a local displacement between two maps, not something
-    # TSA must first write into the current BEV. Needs heatmap_velocity and temporal.
+    # TSA must first write into the current BEV. Needs heatmap_velocity; a static model
+    # (temporal=False) has no history and builds the BEV-only branch instead.
     m.velocity_from_history = False
     # ... and with velocity_detached, that branch's inputs are under stop_gradient: the
     # velocity loss trains the branch, not the BEV that detection reads.
@@ -423,12 +424,10 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
             "config.model.velocity_correlation applies to the history-reading velocity "
             "branch: set config.model.velocity_from_history=True"
         )
-    if m.get("velocity_from_history", False) and not (
-        m.heatmap_head and m.heatmap_velocity and m.temporal
-    ):
+    if m.get("velocity_from_history", False) and not (m.heatmap_head and m.heatmap_velocity):
         raise ValueError(
             "config.model.velocity_from_history feeds the history to the heatmap head's "
-            "velocity branch: set config.model.heatmap_head, heatmap_velocity and temporal"
+            "velocity branch: set config.model.heatmap_head and heatmap_velocity"
         )
     if m.get("heatmap_box", False) and not m.heatmap_head:
         raise ValueError(

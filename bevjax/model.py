@@ -319,6 +319,10 @@ def build_model(config: ml_collections.ConfigDict) -> BEVFormer:
     config_lib.validate_model(m)
     fields = {name: _frozen(value) for name, value in shared_fields(BEVFormer, m).items()}
     fields["dtype"] = _DTYPES[m.dtype]
+    # A static model (temporal=False, e.g. a paper-table row on nano) has no history: its
+    # velocity branch reads the current BEV only, whatever velocity_from_history says.
+    if "velocity_from_history" in fields:
+        fields["velocity_from_history"] = bool(m.velocity_from_history and m.temporal)
     return BEVFormer(**fields)
 
 

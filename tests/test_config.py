@@ -59,7 +59,7 @@ def test_modules_take_keyword_fields_only():
         ({"model.image_hw": None}, r"model\.image_hw must be an \(H, W\) pair, got None"),
         ({"model.query_init": "anchors"}, r"model\.query_init must be one of"),
         ({"model.query_init": "heatmap"}, "heatmap_head=True"),
-        ({"model.velocity_from_history": True}, "heatmap_velocity and temporal"),
+        ({"model.velocity_from_history": True}, "heatmap_head and heatmap_velocity"),
         ({"model.velocity_detached": True}, "velocity_from_history=True"),
         ({"model.velocity_correlation": True}, "velocity_from_history=True"),
         ({"train.loss.heatmap_velocity_radius": -1}, "integer >= 0, got -1"),

@@ -292,3 +292,22 @@ def test_relative_can_bus_matches_the_data_pipeline():
         jnp.zeros((frames - 1,), bool),
     )
     assert float(jnp.abs(reset).max()) == 0.0  # zeros where the sequence restarts
+
+
+def test_static_nano_builds_the_bev_only_velocity_branch():
+    """nano reads the history in its velocity branch; the same config with temporal=False
+    (a paper-table row's static model) validates and builds the BEV-only branch."""
+    from bevjax import config as config_lib
+
+    def heatmap_params(temporal):
+        config = config_lib.synthetic_config("smoke")
+        config.model.temporal = temporal
+        config_lib.validate(config)
+        abstract = jax.eval_shape(lambda key: init_params(config, key), jax.random.key(0))
+        return set(abstract["params"]["heatmap"])
+
+    temporal, static = heatmap_params(True), heatmap_params(False)
+    assert {"motion_conv", "motion_key", "velocity"} <= temporal
+    assert "velocity_conv" not in temporal
+    assert {"velocity_conv", "velocity"} <= static
+    assert not {"motion_conv", "motion_key"} & static
