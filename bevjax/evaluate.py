@@ -100,6 +100,7 @@ def evaluate_detections(
     *,
     history: bool = True,
     zero_velocity: bool = False,
+    history_frames: int | None = None,
 ) -> tuple[dict[str, Any], dict[str, list], list[tuple[dict, dict]]]:
     """Stream `frames` (batches of one [1, ...], the history state carried) through
     `predict` and score them with the nuScenes detection metrics (+ BEV IoU where the
@@ -108,21 +109,35 @@ def evaluate_detections(
     Two controls of the temporal design: `history=False` starts every frame from an
     empty state (the history zeroed: a model that reads it must get worse);
     `zero_velocity=True` scores the detections with vx = vy = 0 (a model whose mAVE is no
-    better than that carries no velocity information).
+    better than that carries no velocity information). A third, `history_frames=k`,
+    rebuilds each frame's state from an empty one through only the k frames before it
+    (what a training clip of k + 1 frames shows the model; None: the whole stream, 0: the
+    same as `history=False`), which tells whether a model trained on short clips suffers
+    from the longer history it streams at test time.
 
     Returns (metrics of `bevjax.eval.detection.evaluate`, detections in the result
     format, the first `keep_frames` (frame, detections) pairs for pictures).
     """
     predict_fn = predict_fn or predict_lib.make_predict_fn(config)
     empty_state = predict_lib.init_state(config, 1)
+    if history_frames is not None and history_frames < 0:
+        raise ValueError(f"history_frames must be >= 0 or None, got {history_frames}")
     state = empty_state
+    recent: list[dict] = []  # the model inputs of the last `history_frames` frames
     results, gt, ego_translations, kept = {}, {}, {}, []
     seg_iou = segmentation.BEVIoU(threshold=float(config.eval.segmentation_threshold))
     waymo_frames = [] if config.eval.get("waymo_metrics", False) else None
     for batch in frames:
+        inputs = predict_lib.model_inputs(batch)
         if not history:
             state = empty_state
-        detections, state = predict_fn(variables, state, predict_lib.model_inputs(batch))
+        elif history_frames is not None:
+            # (the state resets itself where `recent` crosses a scene start)
+            state = empty_state
+            for earlier in recent:
+                _, state = predict_fn(variables, state, earlier)
+            recent = (recent + [inputs])[-history_frames:] if history_frames else []
+        detections, state = predict_fn(variables, state, inputs)
         detections = jax.tree.map(lambda x: np.asarray(x)[0], detections)
         if zero_velocity:
             detections["boxes"] = detections["boxes"].copy()
@@ -248,12 +263,13 @@ def evaluate_checkpoint(
     *,
     history: bool = True,
     zero_velocity: bool = False,
+    history_frames: int | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Stream the held-out frames of `config.data` through the checkpoint's model (the
     history state carried frame to frame) and score them; `blank` feeds grey images
     instead (`blank_images`); `noise_level` > 0 perturbs every frame's extrinsics
-    (`robustness.perturb_frame`, numpy Generator seeded by `noise_seed`); `history` and
-    `zero_velocity` are the controls of `evaluate_detections`.
+    (`robustness.perturb_frame`, numpy Generator seeded by `noise_seed`); `history`,
+    `zero_velocity` and `history_frames` are the controls of `evaluate_detections`.
 
     Returns (metrics, extra): extra holds the restored step and the detections in the
     result format.
@@ -269,11 +285,20 @@ def evaluate_checkpoint(
         rng = np.random.default_rng(noise_seed)
         frames = (robustness.perturb_frame(f, float(noise_level), rng) for f in frames)
     metrics, results, _ = evaluate_detections(
-        config, variables, frames, history=history, zero_velocity=zero_velocity
+        config,
+        variables,
+        frames,
+        history=history,
+        zero_velocity=zero_velocity,
+        history_frames=history_frames,
     )
     extra = {"checkpoint_step": step, "results": results, "blank_images": blank}
-    if not history or zero_velocity:
-        extra["controls"] = {"history": history, "zero_velocity": zero_velocity}
+    if not history or zero_velocity or history_frames is not None:
+        extra["controls"] = {
+            "history": history,
+            "zero_velocity": zero_velocity,
+            "history_frames": history_frames,
+        }
     if noise_level:
         extra["extrinsics_noise"] = {"level": float(noise_level), "seed": noise_seed}
     return metrics, extra

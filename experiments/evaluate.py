@@ -63,6 +63,12 @@ flags.DEFINE_bool(
 flags.DEFINE_bool(
     "zero_velocity", False, "With --checkpoint: score the detections with vx = vy = 0."
 )
+flags.DEFINE_integer(
+    "history_frames",
+    None,
+    "With --checkpoint: rebuild each frame's state from only the "
+    "k frames before it (a training clip's depth; default: the whole stream).",
+)
 FLAGS = flags.FLAGS
 
 
@@ -76,7 +82,11 @@ def main(argv):
     if FLAGS.checkpoint:
         if FLAGS.config is None:
             raise app.UsageError("--checkpoint needs --config FILE.py:PRESET (the model and data)")
-        controls = {"history": FLAGS.history, "zero_velocity": FLAGS.zero_velocity}
+        controls = {
+            "history": FLAGS.history,
+            "zero_velocity": FLAGS.zero_velocity,
+            "history_frames": FLAGS.history_frames,
+        }
         metrics, extra = evaluate_lib.evaluate_checkpoint(
             FLAGS.checkpoint, FLAGS.config, split, FLAGS.blank_images, **controls
         )
@@ -95,8 +105,10 @@ def main(argv):
             raise app.UsageError("--extrinsics_noise needs --checkpoint (it changes the inputs)")
         if FLAGS.blank_images:
             raise app.UsageError("--blank_images needs --checkpoint (it changes the inputs)")
-        if not FLAGS.history or FLAGS.zero_velocity:
-            raise app.UsageError("--nohistory / --zero_velocity need --checkpoint")
+        if not FLAGS.history or FLAGS.zero_velocity or FLAGS.history_frames is not None:
+            raise app.UsageError(
+                "--nohistory / --zero_velocity / --history_frames need --checkpoint"
+            )
         if not FLAGS.gt:
             raise app.UsageError("--gt is required (nuScenes root or GT json)")
         metrics, extra = evaluate_lib.evaluate_result_file(

@@ -423,6 +423,16 @@ def test_class_without_gt_scores_zero_and_errors_one():
     assert result["mAP"] == pytest.approx(0.1)  # car 1, nine classes 0
 
 
+def test_no_predictions_at_all_score_zero():
+    """A model that detects nothing anywhere (e.g. an untrained one, or a control with
+    blank cameras) scores mAP 0 and errors 1, it does not break the evaluation."""
+    gt = {"a": [box("a", "car", 5.0)], "b": [box("b", "bus", 3.0)]}
+    result = det.evaluate(gt, {"a": [], "b": []})
+    assert result["mAP"] == 0.0 and result["NDS"] == 0.0
+    assert all(result[k] == 1.0 for k in ("mATE", "mASE", "mAOE", "mAVE", "mAAE"))
+    assert result["per_class"]["car"]["num_pred"] == 0
+
+
 def test_recall_never_reaching_min_recall():
     gt = {"a": [box("a", "car", float(x)) for x in range(0, 40, 2)]}  # 20 GT
     pred = {"a": [box("a", "car", 0.0, score=0.9)]}  # one perfect match: recall 0.05

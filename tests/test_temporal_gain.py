@@ -70,3 +70,44 @@ def test_history_switches_stay_off_in_the_static_model():
     assert static.heatmap_velocity and temporal.heatmap_velocity
     for config in configs.values():
         config_lib.validate(config)
+
+
+@pytest.mark.parametrize("history_frames", [None, 0, 1, 2])
+def test_history_frames_rebuilds_each_state_from_the_frames_before_it(result, history_frames):
+    """`evaluate_detections(history_frames=k)` hands the model, for frame j, the state of
+    frames j-k .. j-1 fed in order from an empty state (k=None: every earlier frame).
+    A stand-in predict function writes the frames its state saw into its boxes."""
+    import numpy as np
+
+    from bevjax import evaluate as evaluate_lib
+
+    _, record = result
+    config = temporal_gain.variant_configs(
+        "smoke", 2, seed=0, overrides={"data.root": record["config"]["data"]["root"]}
+    )["temporal"]
+    slots = 8
+
+    def predict_fn(variables, state, inputs):
+        seen = state if isinstance(state, tuple) else ()  # the real empty state
+        boxes = np.full((1, slots, 9), -1.0, np.float32)
+        boxes[0, : len(seen[-slots:]), 0] = seen[-slots:]
+        detections = {
+            "boxes": boxes,
+            "scores": np.zeros((1, slots), np.float32),
+            "labels": np.zeros((1, slots), np.int32),
+            "valid": np.zeros((1, slots), bool),
+        }
+        return detections, seen + (float(np.asarray(inputs["timestamp"])[0]),)
+
+    frames = list(evaluate_lib.eval_frames(config))
+    _, _, kept = evaluate_lib.evaluate_detections(
+        config, {}, frames, predict_fn, keep_frames=len(frames), history_frames=history_frames
+    )
+    times = [float(np.float32(np.asarray(f["timestamp"])[0])) for f in frames]
+    assert len(kept) == len(frames) >= 3
+    for j, (_, detections) in enumerate(kept):
+        start = 0 if history_frames is None else max(j - history_frames, 0)
+        expected = times[start:j][-slots:]
+        got = detections["boxes"][:, 0]
+        np.testing.assert_array_equal(got[: len(expected)], np.float32(expected))
+        assert np.all(got[len(expected) :] == -1.0)

@@ -252,7 +252,7 @@ def box_table(
 
     def vector(field: str, length: int, allow_nan: bool = False) -> np.ndarray:
         try:
-            arr = np.array([box[field] for box in flat], dtype=np.float64).reshape(n, -1)
+            arr = np.array([box[field] for box in flat], dtype=np.float64).reshape(n, length)
         except (KeyError, TypeError, ValueError):
             arr = None
         ok = arr is not None and arr.shape == (n, length)
