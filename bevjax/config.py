@@ -95,6 +95,10 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # of the two maps (+-3 cells) and its soft-argmax displacement: the motion as a
     # matching cost (FlowNet / RAFT) instead of something the convs must learn to compare.
     m.velocity_correlation = False
+    # ... and with velocity_from_displacement, that branch's velocity is the soft-argmax
+    # displacement in metres over the time between the two frames, plus the convs'
+    # correction: the velocity loss then trains the matching itself (GC-Net's soft-argmin).
+    m.velocity_from_displacement = False
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
     # regression heads). With query_init='heatmap' each query starts from its peak's box
@@ -423,6 +427,11 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
         raise ValueError(
             "config.model.velocity_correlation applies to the history-reading velocity "
             "branch: set config.model.velocity_from_history=True"
+        )
+    if m.get("velocity_from_displacement", False) and not m.get("velocity_correlation", False):
+        raise ValueError(
+            "config.model.velocity_from_displacement reads the correlation's displacement: "
+            "set config.model.velocity_correlation=True"
         )
     if m.get("velocity_from_history", False) and not (m.heatmap_head and m.heatmap_velocity):
         raise ValueError(

@@ -101,6 +101,7 @@ class BEVFormer(nn.Module, kw_only=True):
     velocity_from_history: bool = False  # ... read from the current and the previous BEV
     velocity_detached: bool = False  # ... whose loss does not train the BEV
     velocity_correlation: bool = False  # ... which also reads the two maps' correlation
+    velocity_from_displacement: bool = False  # ... whose soft-argmax motion it starts from
     heatmap_box: bool = False  # ... and a box per centre cell (the queries' priors)
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)
@@ -212,10 +213,12 @@ class BEVFormer(nn.Module, kw_only=True):
         history_shift: jax.Array | None = None,
         train: bool = False,
         with_head: bool = True,
+        history_gap: jax.Array | None = None,
     ) -> dict[str, Any]:
         """images [B, N, H, W, 3] uint8, lidar2img [B, N, 4, 4], can_bus [B, 18], history
         [B, Q, C] (already aligned), history_valid [B] bool, history_shift [B, 2] or None
-        (the reference alignment's TSA shift).
+        (the reference alignment's TSA shift), history_gap [B] seconds since the history's
+        frame or None (read by `velocity_from_displacement` only).
 
         Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
         'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32), and with
@@ -234,7 +237,11 @@ class BEVFormer(nn.Module, kw_only=True):
             if self.heatmap_head:
                 # The aligned previous BEV where there is one, zeros elsewhere.
                 previous = jnp.where(history_valid[:, None, None], history, 0.0)
-                dense = self.heatmap(bev, tuple(self.bev_hw), previous)
+                rate = None
+                if history_gap is not None:
+                    gap = history_gap.astype(jnp.float32)
+                    rate = jnp.where(history_valid & (gap > 0), 1.0 / jnp.maximum(gap, 1e-3), 0.0)
+                dense = self.heatmap(bev, tuple(self.bev_hw), previous, rate)
             if dense:
                 outputs["bev_heatmap"] = dense["logits"]
                 if "velocity" in dense:
@@ -508,6 +515,7 @@ def frame_step(
         history_shift,
         train=train,
         with_head=with_head,
+        history_gap=frame["timestamp"] - state.timestamp,
         rngs=rngs,
     )
     outputs["diagnostics"]["history_used"] = continues

@@ -55,7 +55,12 @@ def _define_flags() -> None:
 
 
 # Model switches that only a temporal model can have (they read the previous BEV).
-HISTORY_SWITCHES = ("velocity_from_history", "velocity_detached", "velocity_correlation")
+HISTORY_SWITCHES = (
+    "velocity_from_history",
+    "velocity_detached",
+    "velocity_correlation",
+    "velocity_from_displacement",
+)
 
 VARIANTS = ("temporal", "temporal_history_zeroed", "temporal_velocity_zeroed", "static")
 

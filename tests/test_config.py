@@ -62,6 +62,7 @@ def test_modules_take_keyword_fields_only():
         ({"model.velocity_from_history": True}, "heatmap_head and heatmap_velocity"),
         ({"model.velocity_detached": True}, "velocity_from_history=True"),
         ({"model.velocity_correlation": True}, "velocity_from_history=True"),
+        ({"model.velocity_from_displacement": True}, "velocity_correlation=True"),
         ({"train.loss.heatmap_velocity_radius": -1}, "integer >= 0, got -1"),
         ({"model.heatmap_box": True}, "branch of the heatmap head"),
     ],

@@ -2,6 +2,7 @@
 labels of the paper presets, and output shapes of every ablation variant."""
 
 import contextlib
+import dataclasses
 import functools
 
 import jax
@@ -311,3 +312,37 @@ def test_static_nano_builds_the_bev_only_velocity_branch():
     assert "velocity_conv" not in temporal
     assert {"velocity_conv", "velocity"} <= static
     assert not {"motion_conv", "motion_key"} & static
+
+
+@pytest.mark.parametrize("from_displacement", [True, False])
+def test_displacement_velocity_scales_with_the_time_between_frames(from_displacement):
+    """frame_step hands the heatmap head the time since the history's frame: with
+    `velocity_from_displacement` the dense velocity is a + b / gap (the measured motion
+    over the gap, plus the branch's correction), so v(0.25) - v(0.5) = 2 (v(0.5) - v(1));
+    without it the gap changes nothing."""
+    from test_model import random_state
+
+    config = mini.mini_config(
+        heatmap_head=True,
+        heatmap_velocity=True,
+        velocity_from_history=True,
+        velocity_correlation=True,
+        velocity_from_displacement=from_displacement,
+    )
+    rng = np.random.default_rng(0)
+    clip = make_clip(rng, 1, 1)
+    variables = init_params(config, jax.random.key(3))
+    base = random_state(config, rng, 1, clip=clip)
+    step = jax.jit(lambda state: frame_step(variables, state, frame_at(clip, 0), config=config))
+    velocity = {}
+    for gap in (0.25, 0.5, 1.0):
+        state = dataclasses.replace(base, timestamp=jnp.full((1,), -gap, jnp.float32))
+        outputs, _ = step(state)
+        assert bool(outputs["diagnostics"]["history_used"][0])
+        velocity[gap] = np.asarray(outputs["bev_velocity"], np.float64)
+    near, mid, far = velocity[0.25] - velocity[0.5], velocity[0.5], velocity[1.0]
+    if from_displacement:
+        assert np.abs(mid - far).max() > 1e-4  # the measured part is not zero
+        np.testing.assert_allclose(near, 2 * (mid - far), atol=1e-4)
+    else:
+        np.testing.assert_array_equal(velocity[0.25], velocity[1.0])

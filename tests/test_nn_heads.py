@@ -308,3 +308,47 @@ def test_correlation_velocity_branch_reads_the_history_locally():
     none = head.apply(variables, bev, (h, w), None)
     zero = head.apply(variables, bev, (h, w), jnp.zeros_like(history))
     np.testing.assert_array_equal(none["velocity"], zero["velocity"])
+
+
+def test_displacement_velocity_by_hand():
+    """(dy, dx) cells over the gap -> (vx, vy) m/s: columns are x, rows are y, each with
+    its own cell size (a 25 x 50 grid over 102.4 m: 4.096 m rows, 2.048 m columns)."""
+    from bevjax.nn.heads import displacement_velocity
+
+    pc_range = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    displacement = jnp.zeros((2, 25, 50, 2)).at[:, 3, 4].set(jnp.array([1.0, 2.0]))
+    rate = jnp.array([2.0, 0.0])  # 0.5 s between the maps; no history
+    velocity = np.asarray(displacement_velocity(displacement, rate, (25, 50), pc_range))
+    np.testing.assert_allclose(velocity[0, 3, 4], [2 * 2.048 * 2, 1 * 4.096 * 2], rtol=1e-6)
+    assert np.count_nonzero(velocity[0]) == 2 and np.count_nonzero(velocity[1]) == 0
+    none = displacement_velocity(displacement, None, (25, 50), pc_range)
+    np.testing.assert_array_equal(np.asarray(none), 0.0)
+
+
+def test_velocity_from_displacement_measures_a_known_shift():
+    """With the branch's own correction zeroed, `velocity_from_displacement` returns the
+    motion the correlation measures: a history that is this map moved by (1, 2) cells
+    0.5 s ago reads (2 x 2.048, 1 x 2.048) / 0.5 m/s wherever the match is on the grid;
+    without a history (rate 0) the measured part is 0."""
+    from bevjax.nn.heads import BEVHeatmapHead
+
+    h, w, c = 14, 16, 32
+    head = BEVHeatmapHead(num_classes=2, embed_dims=c, heatmap_velocity=True,
+                          velocity_from_history=True, velocity_correlation=True,
+                          velocity_from_displacement=True)  # fmt: skip
+    rng = np.random.default_rng(2)
+    current = rng.normal(size=(1, h, w, c)).astype(np.float32)
+    previous = np.roll(current, shift=(-1, -2), axis=(1, 2))  # previous[i-1, j-2] = now[i, j]
+    bev, history = (jnp.asarray(a.reshape(1, h * w, c)) for a in (current, previous))
+    variables = head.init(jax.random.key(0), bev, (h, w), history, jnp.array([2.0]))
+    params = jax.tree.map(jnp.asarray, variables["params"])
+    params["motion_key"]["kernel"] = 3.0 * jnp.eye(c, 32)  # a sharp matching cost
+    params["velocity"] = jax.tree.map(jnp.zeros_like, params["velocity"])  # no correction
+    out = head.apply({"params": params}, bev, (h, w), history, jnp.array([2.0]))
+    velocity = np.asarray(out["velocity"]).reshape(h, w, 2)
+    cell_x, cell_y = 102.4 / w, 102.4 / h
+    inner = velocity[3 : h - 3, 3 : w - 3]
+    np.testing.assert_allclose(inner[..., 0], 2 * cell_x * 2.0, atol=1e-3)
+    np.testing.assert_allclose(inner[..., 1], 1 * cell_y * 2.0, atol=1e-3)
+    still = head.apply({"params": params}, bev, (h, w), history, jnp.array([0.0]))
+    np.testing.assert_array_equal(np.asarray(still["velocity"]), 0.0)

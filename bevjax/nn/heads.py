@@ -336,6 +336,26 @@ def soft_argmax_displacement(cost: jax.Array, radius: int) -> jax.Array:
     return (weights @ offsets).astype(cost.dtype)
 
 
+def displacement_velocity(
+    displacement: jax.Array,
+    history_rate: jax.Array | None,
+    bev_hw: tuple[int, int],
+    pc_range: Sequence[float],
+) -> jax.Array:
+    """displacement [B, H, W, 2] (dy, dx) in cells (`soft_argmax_displacement`),
+    history_rate [B] 1/s (None: zeros) -> velocity [B, H, W, 2] (vx, vy) in m/s of the BEV
+    frame: columns run along x and rows along y, each cell (x_max - x_min) / W by
+    (y_max - y_min) / H metres."""
+    height, width = bev_hw
+    cell = jnp.asarray(
+        [(pc_range[3] - pc_range[0]) / width, (pc_range[4] - pc_range[1]) / height], jnp.float32
+    )
+    if history_rate is None:
+        return jnp.zeros(displacement.shape, jnp.float32)
+    metres = displacement.astype(jnp.float32)[..., ::-1] * cell[None, None, None]  # (dx, dy) m
+    return metres * history_rate.astype(jnp.float32)[:, None, None, None]
+
+
 class BEVHeatmapHead(nn.Module, kw_only=True):
     """Auxiliary dense head (not in the paper): per-class object-centre logits on the BEV,
     and optionally each centre cell's velocity.
@@ -361,6 +381,12 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     # The history-reading branch also gets a local correlation volume between the two maps
     # and its soft-argmax displacement (`bev_correlation`): motion as a matching cost.
     velocity_correlation: bool = False
+    # The velocity is the correlation's soft-argmax displacement in metres over the time
+    # between the two maps (`history_rate`), plus what the branch's convs add: the
+    # matching cost is then trained by the velocity loss itself (GC-Net's soft-argmin
+    # regression), and a model starts from the motion it measures.
+    velocity_from_displacement: bool = False
+    pc_range: Sequence[float] = constants.PC_RANGE
     # A box per centre cell (`losses.heatmap_box_targets` layout), the queries' priors.
     heatmap_box: bool = False
     dtype: jnp.dtype = jnp.float32
@@ -371,9 +397,13 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
         bev: jax.Array,
         bev_hw: tuple[int, int],
         history: jax.Array | None = None,
+        history_rate: jax.Array | None = None,
     ) -> dict[str, jax.Array]:
         """history [B, H*W, C]: the previous BEV aligned on this grid, zeros where there
-        is none (read only with `velocity_from_history`; None counts as zeros)."""
+        is none (read only with `velocity_from_history`; None counts as zeros).
+        history_rate [B]: 1 / (seconds between the previous map and this one), 0 where
+        there is no history (read only with `velocity_from_displacement`; None counts as
+        zeros)."""
         batch, cells, channels = bev.shape
         height, width = bev_hw
         if cells != height * width:
@@ -402,13 +432,17 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             previous = jnp.zeros_like(x) if history is None else history.reshape(x.shape)
             previous = previous.astype(self.dtype)
             y = jnp.concatenate([x, previous], axis=-1)
+            measured = None
             if self.velocity_correlation:
                 # One projection for both maps, no bias: a zero history matches nothing.
                 key = nn.Dense(MOTION_KEY_DIMS, use_bias=False, dtype=self.dtype, name="motion_key")
                 cost = bev_correlation(key(x), key(previous), MOTION_RADIUS)
-                y = jnp.concatenate(
-                    [y, cost, soft_argmax_displacement(cost, MOTION_RADIUS)], axis=-1
-                )
+                displacement = soft_argmax_displacement(cost, MOTION_RADIUS)  # (dy, dx) cells
+                y = jnp.concatenate([y, cost, displacement], axis=-1)
+                if self.velocity_from_displacement:
+                    measured = displacement_velocity(
+                        displacement, history_rate, (height, width), self.pc_range
+                    )
             if self.velocity_detached:
                 y = jax.lax.stop_gradient(y)
             y = nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name="motion_conv")(y)
@@ -421,7 +455,10 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                 name="motion_conv_dilated",
             )(nn.relu(y))
             y = nn.Conv(2, (1, 1), dtype=self.dtype, name="velocity")(nn.relu(y))
-            outputs["velocity"] = y.reshape(batch, cells, 2).astype(jnp.float32)
+            velocity = y.reshape(batch, cells, 2).astype(jnp.float32)
+            if measured is not None:
+                velocity = velocity + measured.reshape(batch, cells, 2)
+            outputs["velocity"] = velocity
         elif self.heatmap_velocity:
             outputs["velocity"] = branch("velocity", "velocity_conv", 2)
         if self.heatmap_box:
