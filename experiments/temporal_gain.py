@@ -52,6 +52,12 @@ def _define_flags() -> None:
     flags.DEFINE_enum("preset", "nano", ("nano", "smoke"), "Synthetic preset.")
     flags.DEFINE_string("out", None, "Output directory.")
     flags.DEFINE_multi_string("set", [], "KEY=VALUE config override for both models.")
+    flags.DEFINE_bool(
+        "probe",
+        False,
+        "Only the dense-velocity probe of the finished runs under --out "
+        "(dense_velocity_at_centres), printed; nothing trained or written.",
+    )
 
 
 # Model switches that only a temporal model can have (they read the previous BEV).
@@ -152,6 +158,65 @@ def velocity_fit(
     return {"pairs": len(gt_v), "slope": slope, "r2": r2}
 
 
+# Vehicle classes of the dense-velocity probe (SPEC 6 order: car .. trailer).
+VEHICLE_CLASSES = ("car", "truck", "construction_vehicle", "bus", "trailer")
+
+
+def dense_velocity_at_centres(
+    config: ml_collections.ConfigDict, variables: Mapping[str, Any]
+) -> dict[str, dict[str, float]]:
+    """The dense velocity branch where the GT objects are, not where the detector put
+    them: the held-out frames are streamed (history carried) and the heatmap head's
+    velocity is read at each GT centre's cell. Per group ('moving_vehicles' > 0.5 m/s,
+    'still_vehicles', 'pedestrians'): the number of boxes `n`, the mean L2 error `error`
+    (m/s), the same with a zero velocity `zero_error` (the mean GT speed) and the slope of
+    predicted on GT velocity (both components pooled). {} for a model without one."""
+    if not (config.model.heatmap_head and config.model.heatmap_velocity):
+        return {}
+    import jax
+
+    from bevjax import losses
+    from bevjax import model as model_lib
+    from bevjax.data import common
+
+    m = config.model
+    step = jax.jit(lambda v, s, f: model_lib.frame_step(v, s, f, config=config, train=False))
+    state = predict_lib.init_state(config, 1)
+    vehicles = [common.CLASS_NAMES.index(n) for n in VEHICLE_CLASSES]
+    pedestrian = common.CLASS_NAMES.index("pedestrian")
+    gt_v, pred_v, labels = [], [], []
+    for batch in evaluate_lib.eval_frames(config):
+        outputs, state = step(variables, state, predict_lib.model_inputs(batch))
+        boxes = np.asarray(batch["gt_boxes"], np.float32)[:1]
+        label = np.asarray(batch["gt_labels"])[:1]
+        cell, _, present = (
+            np.asarray(a)[0]
+            for a in losses.heatmap_box_targets(boxes, label, tuple(m.bev_hw), m.pc_range)
+        )
+        keep = present & np.all(np.isfinite(boxes[0, :, 7:9]), -1)
+        gt_v.append(boxes[0, keep, 7:9])
+        pred_v.append(np.asarray(outputs["bev_velocity"])[0, cell[keep]])
+        labels.append(label[0, keep])
+    g, p, label = (np.concatenate(a) for a in (gt_v, pred_v, labels))
+    speed = np.hypot(g[:, 0], g[:, 1])
+    vehicle = np.isin(label, vehicles)
+    groups = {
+        "moving_vehicles": vehicle & (speed > 0.5),
+        "still_vehicles": vehicle & (speed <= 0.5),
+        "pedestrians": label == pedestrian,
+    }
+    out = {}
+    for name, sel in groups.items():
+        gg, pp = g[sel], p[sel]
+        out[name] = {
+            "n": int(sel.sum()),
+            "error": float(np.hypot(*(pp - gg).T).mean()) if sel.any() else float("nan"),
+            "zero_error": float(speed[sel].mean()) if sel.any() else float("nan"),
+            "slope": float(np.sum(gg * pp) / np.sum(gg * gg)) if np.any(gg) else float("nan"),
+        }
+    return out
+
+
 def run_seed(
     preset: str, steps: int, seed: int, out: str, overrides: Mapping[str, Any] | None = None
 ) -> list[dict[str, Any]]:
@@ -174,6 +239,8 @@ def run_seed(
             rows.append({"seed": seed, "variant": label, **evaluate_lib.summary(metrics)})
         fit = velocity_fit(config, variables)
         rows[-len(controls)].update({f"velocity_{k}": v for k, v in fit.items()})
+        for group, stats in dense_velocity_at_centres(config, variables).items():
+            rows[-len(controls)].update({f"dense_{group}_{k}": v for k, v in stats.items()})
     return rows
 
 
@@ -247,12 +314,52 @@ def markdown(record: Mapping[str, Any]) -> str:
                 f"- seed {r['seed']} {r['variant']}: slope {r['velocity_slope']:.3f}, "
                 f"R^2 {r['velocity_r2']:.3f}, {r['velocity_pairs']} pairs"
             )
+    dense = [r for r in record["runs"] if "dense_moving_vehicles_error" in r]
+    if dense:
+        lines += ["", "Dense velocity at the GT centres (m/s; error against zero-velocity error):"]
+        for r in dense:
+            groups = ("moving_vehicles", "still_vehicles", "pedestrians")
+            lines.append(
+                f"- seed {r['seed']} {r['variant']}: "
+                + "; ".join(
+                    f"{g} {r[f'dense_{g}_error']:.2f} / {r[f'dense_{g}_zero_error']:.2f} "
+                    f"(slope {r[f'dense_{g}_slope']:.2f}, n {r[f'dense_{g}_n']})"
+                    for g in groups
+                )
+            )
     motion = record.get("world_motion")
     if motion:
         lines += [
             "",
             "World motion (held-out GT): " + ", ".join(f"{k} {v:.3g}" for k, v in motion.items()),
         ]
+    return "\n".join(lines) + "\n"
+
+
+def probe_markdown(
+    out: str,
+    seeds: Sequence[int],
+    steps: int,
+    preset: str = "nano",
+    overrides: Mapping[str, Any] | None = None,
+) -> str:
+    """`dense_velocity_at_centres` of the finished models under `out` (the layout of
+    `run`), as a markdown table."""
+    lines = [
+        "| seed | model | group | n | error (m/s) | zero-velocity error | slope |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for seed in seeds:
+        for name, config in variant_configs(preset, steps, seed, overrides).items():
+            workdir = os.path.join(out, f"seed_{seed}", name)
+            loop.check_run_config(config, workdir)
+            checkpoints = os.path.join(workdir, "checkpoints")
+            variables, _ = checkpoint_lib.load_variables(checkpoints, config)
+            for group, r in dense_velocity_at_centres(config, variables).items():
+                lines.append(
+                    f"| {seed} | {name} | {group} | {r['n']} | {r['error']:.3f} | "
+                    f"{r['zero_error']:.3f} | {r['slope']:.3f} |"
+                )
     return "\n".join(lines) + "\n"
 
 
@@ -296,6 +403,10 @@ def main(argv):
         raise app.UsageError("--out is required")
     loop.quiet_logs()
     overrides = config_lib.parse_overrides(values.set)
+    if values.probe:
+        print(probe_markdown(values.out, list(range(values.seeds)), values.steps, values.preset,
+                             overrides))  # fmt: skip
+        return
     record = run(list(range(values.seeds)), values.steps, values.out, values.preset, overrides)
     print(markdown(record))
 

@@ -111,3 +111,34 @@ def test_history_frames_rebuilds_each_state_from_the_frames_before_it(result, hi
         got = detections["boxes"][:, 0]
         np.testing.assert_array_equal(got[: len(expected)], np.float32(expected))
         assert np.all(got[len(expected) :] == -1.0)
+
+
+def test_dense_velocity_probe_rows_and_a_zero_velocity_model(result):
+    """Both trained models carry the dense-velocity probe; with the velocity branch's last
+    layer zeroed, its error is exactly the zero-velocity error (the GT speed) and its
+    slope 0; the --probe table reads the finished runs."""
+    import jax
+    import jax.numpy as jnp
+
+    out, record = result
+    for run in record["runs"]:
+        if run["variant"] in ("temporal", "static"):
+            assert run["dense_moving_vehicles_n"] + run["dense_still_vehicles_n"] > 0
+    root = record["config"]["data"]["root"]
+    config = temporal_gain.variant_configs("smoke", 2, seed=0, overrides={"data.root": root})[
+        "temporal"
+    ]
+    from bevjax import checkpoint as checkpoint_lib
+
+    variables, _ = checkpoint_lib.load_variables(
+        os.path.join(out, "seed_0", "temporal", "checkpoints"), config
+    )
+    params = jax.tree.map(jnp.asarray, variables["params"])
+    params["heatmap"]["velocity"] = jax.tree.map(jnp.zeros_like, params["heatmap"]["velocity"])
+    probe = temporal_gain.dense_velocity_at_centres(config, {**variables, "params": params})
+    for group in probe.values():
+        if group["n"]:
+            assert group["error"] == pytest.approx(group["zero_error"], rel=1e-6)
+            assert group["slope"] == 0.0 or group["zero_error"] == 0.0
+    table = temporal_gain.probe_markdown(out, [0], 2, "smoke", {"data.root": root})
+    assert "| 0 | temporal | moving_vehicles |" in table and "| 0 | static |" in table
