@@ -189,7 +189,8 @@ def check_run_config(config: ml_collections.ConfigDict, workdir: str) -> None:
     """The run in `workdir` was made with `config` (its WORKDIR/config.json, written by
     `record_run_config`), up to `RESTART_FREE_KEYS`: resuming or reusing it under another
     config would report the old model under the new settings. A ValueError names the
-    keys that differ; a workdir without a record passes (nothing to compare)."""
+    keys that differ; a workdir without a record passes (nothing to compare), and so does
+    a key the record lacks whose value is off (False, None, 0: a switch added later)."""
     path = os.path.join(workdir, RUN_CONFIG)
     if not os.path.isfile(path):
         return
@@ -199,7 +200,10 @@ def check_run_config(config: ml_collections.ConfigDict, workdir: str) -> None:
     differ = sorted(
         key
         for key in set(stored) | set(current)
-        if stored.get(key) != current.get(key) and not key.startswith(RESTART_FREE_KEYS)
+        if stored.get(key) != current.get(key)
+        and not key.startswith(RESTART_FREE_KEYS)
+        # a switch added to bevjax after the run, left off, does not change the run
+        and not (key not in stored and current.get(key) in (False, None, 0))
     )
     if differ:
         details = ", ".join(f"{k}={stored.get(k)!r} (now {current.get(k)!r})" for k in differ[:6])

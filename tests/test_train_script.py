@@ -367,4 +367,8 @@ def test_a_run_is_not_resumed_under_another_config(data_root, uninterrupted):
     assert open(os.path.join(workdir, "config.json")).read() == stored
     relaxed = smoke_config(data_root)
     relaxed.train.log_every, relaxed.data.num_workers = 3, 1
+    relaxed.model.switch_added_later = False  # a field the record lacks, left off
     loop.check_run_config(relaxed, workdir)  # passes
+    relaxed.model.switch_added_later = True
+    with pytest.raises(ValueError, match=r"model\.switch_added_later=None \(now True\)"):
+        loop.check_run_config(relaxed, workdir)
