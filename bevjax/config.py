@@ -252,6 +252,9 @@ def _train_config(preset: str) -> ml_collections.ConfigDict:
     t.loss.heatmap_velocity_weight = 1.0  # used only with config.model.heatmap_velocity
     # ... over the cells within this many of each GT centre's cell (0: that cell only)
     t.loss.heatmap_velocity_radius = 0
+    # Cross-entropy of the velocity branch's correlation volume against each GT centre's
+    # displacement since the history's frame (model.velocity_correlation; 0: off).
+    t.loss.motion_match_weight = 0.0
     t.loss.heatmap_box_weight = 0.25  # used only with config.model.heatmap_box (CenterPoint)
     # Segmentation masks (config.model.seg_head), on every mask-decoder layer: sigmoid
     # focal (gamma 2, alpha 0.25, mean over cells) + dice, per class and example (our
@@ -522,6 +525,16 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if isinstance(radius, bool) or not isinstance(radius, numbers.Integral) or radius < 0:
         raise ValueError(
             f"config.train.loss.heatmap_velocity_radius must be an integer >= 0, got {radius!r}"
+        )
+    match = config.train.loss.get("motion_match_weight", 0.0)
+    if not isinstance(match, numbers.Real) or isinstance(match, bool) or not match >= 0:
+        raise ValueError(
+            f"config.train.loss.motion_match_weight must be a number >= 0, got {match!r}"
+        )
+    if match > 0 and not (m.get("velocity_correlation", False) and m.temporal):
+        raise ValueError(
+            "config.train.loss.motion_match_weight trains the velocity branch's correlation "
+            "volume: set config.model.velocity_correlation=True (a temporal model)"
         )
     data_hw, model_hw = tuple(d.image_hw), tuple(m.image_hw)
     if data_hw != model_hw:

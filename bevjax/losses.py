@@ -405,6 +405,57 @@ def heatmap_velocity_loss(
     return config.train.loss.heatmap_velocity_weight * total / jnp.maximum(count, 1.0)
 
 
+def motion_match_loss(
+    cost: jax.Array,
+    history_gap: jax.Array,
+    gt_boxes: jax.Array,
+    gt_labels: jax.Array,
+    config: ml_collections.ConfigDict,
+    *,
+    axis_name: str | None = None,
+) -> jax.Array:
+    """Cross-entropy of the correlation volume at each GT centre's cell against the GT
+    displacement since the history's frame (flow supervision of the matching cost, as in
+    stereo / flow networks that classify disparity): the target spreads the displacement
+    d = (vy, vx) x gap / cell (in cells, clipped to the volume's +-r) bilinearly over the
+    four nearest displacement bins, so its mean is d. Normalised by the number of boxes
+    counted in the global batch; boxes without a history (gap 0) or a finite velocity
+    are left out.
+
+    cost [B, H*W, (2r+1)^2] (`heads.bev_correlation` layout: bin (dy + r) * (2r + 1) +
+    dx + r), history_gap [B] s, gt_boxes [B, M, 9], gt_labels [B, M].
+    Returns config.train.loss.motion_match_weight x the loss (this device's share under
+    pmap: psum it over `axis_name`).
+    """
+    m = config.model
+    height, width = (int(v) for v in m.bev_hw)
+    span = int(round(np.sqrt(cost.shape[-1])))
+    radius = (span - 1) // 2
+    if span * span != cost.shape[-1]:
+        raise ValueError(f"cost: expected (2r+1)^2 displacement bins, got {cost.shape[-1]}")
+    col, row, present, (cell_x, cell_y) = _centre_cells(
+        gt_boxes, gt_labels, (height, width), m.pc_range
+    )
+    velocity = gt_boxes[..., 7:9].astype(jnp.float32)
+    gap = history_gap.astype(jnp.float32)[:, None]  # [B, 1]
+    counted = present & jnp.all(jnp.isfinite(velocity), -1) & (gap > 0)  # [B, M]
+    velocity = jnp.where(counted[..., None], velocity, 0.0)
+    d_row = jnp.clip(velocity[..., 1] * gap / cell_y, -radius, radius)
+    d_col = jnp.clip(velocity[..., 0] * gap / cell_x, -radius, radius)
+    bins = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    w_row = jnp.maximum(0.0, 1.0 - jnp.abs(bins[None, None] - d_row[..., None]))  # [B, M, span]
+    w_col = jnp.maximum(0.0, 1.0 - jnp.abs(bins[None, None] - d_col[..., None]))
+    target = (w_row[..., :, None] * w_col[..., None, :]).reshape(*counted.shape, span * span)
+    cell = jnp.where(counted, row * width + col, 0).astype(jnp.int32)
+    at_centre = jnp.take_along_axis(cost.astype(jnp.float32), cell[..., None], axis=1)
+    error = -(target * jax.nn.log_softmax(at_centre, axis=-1)).sum(-1)  # [B, M]
+    count = counted.sum().astype(jnp.float32)
+    if axis_name is not None:
+        count = lax.psum(count, axis_name)
+    total = jnp.where(counted, error, 0.0).sum()
+    return config.train.loss.motion_match_weight * total / jnp.maximum(count, 1.0)
+
+
 def heatmap_box_targets(
     gt_boxes: jax.Array, gt_labels: jax.Array, bev_hw: tuple[int, int], pc_range
 ) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -223,7 +223,9 @@ class BEVFormer(nn.Module, kw_only=True):
         Returns {'bev': [B, Q, C] float32, 'diagnostics': {...}} and, with the head,
         'cls_logits' [L, B, K, classes], 'box_code' [L, B, K, 10] (float32), and with
         `heatmap_head` 'bev_heatmap' [B, H*W, classes] logits (+ 'bev_velocity' [B, H*W, 2]
-        with `heatmap_velocity`, 'bev_box' [B, H*W, 8] with `heatmap_box`), and with
+        with `heatmap_velocity`, 'bev_box' [B, H*W, 8] with `heatmap_box`, and with
+        `velocity_correlation` and a history_gap 'bev_motion_cost' [B, H*W, 49], the
+        correlation volume, and 'history_gap' [B] s, 0 without history), and with
         `seg_head` 'seg_logits' [L, B, S, H*W] (mask logits per mask-decoder layer).
         """
         deterministic = not train
@@ -242,6 +244,9 @@ class BEVFormer(nn.Module, kw_only=True):
                     gap = history_gap.astype(jnp.float32)
                     rate = jnp.where(history_valid & (gap > 0), 1.0 / jnp.maximum(gap, 1e-3), 0.0)
                 dense = self.heatmap(bev, tuple(self.bev_hw), previous, rate)
+                if "motion_cost" in dense and history_gap is not None:
+                    outputs["bev_motion_cost"] = dense["motion_cost"]
+                    outputs["history_gap"] = jnp.where(rate > 0, history_gap, 0.0)
             if dense:
                 outputs["bev_heatmap"] = dense["logits"]
                 if "velocity" in dense:

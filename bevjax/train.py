@@ -401,7 +401,13 @@ def _all_finite(tree: PyTree) -> jax.Array:
 
 
 # Losses of the optional heads, reported next to loss_cls / loss_box when present.
-_AUX_LOSSES = ("loss_heatmap", "loss_heatmap_velocity", "loss_heatmap_box", "loss_seg")
+_AUX_LOSSES = (
+    "loss_heatmap",
+    "loss_heatmap_velocity",
+    "loss_motion_match",
+    "loss_heatmap_box",
+    "loss_seg",
+)
 # Counts of what a static limit dropped in the trained frames of the (global) batch.
 _LIMIT_COUNTS = ("sca_overflow", "gt_truncated")
 
@@ -437,6 +443,16 @@ def clip_loss(
             outputs["bev_velocity"], gt_boxes, gt_labels, config, axis_name=axis_name
         )
         loss = loss + aux["loss_heatmap_velocity"]
+    if "bev_motion_cost" in outputs and config.train.loss.get("motion_match_weight", 0.0) > 0:
+        aux["loss_motion_match"] = losses.motion_match_loss(
+            outputs["bev_motion_cost"],
+            outputs["history_gap"],
+            gt_boxes,
+            gt_labels,
+            config,
+            axis_name=axis_name,
+        )
+        loss = loss + aux["loss_motion_match"]
     if "bev_box" in outputs:  # config.model.heatmap_box
         aux["loss_heatmap_box"] = losses.heatmap_box_loss(
             outputs["bev_box"], gt_boxes, gt_labels, config, axis_name=axis_name

@@ -90,6 +90,7 @@ def variant_configs(
             # keeps the rest (e.g. the dense velocity branch on its BEV alone).
             for switch in HISTORY_SWITCHES:
                 config.model[switch] = False
+            config.train.loss.motion_match_weight = 0.0  # no correlation volume to train
         configs[name] = config
     return configs
 

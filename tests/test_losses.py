@@ -399,3 +399,77 @@ def test_segmentation_loss_hand_computed(config):
     assert float(losses.segmentation_loss(jnp.asarray(-sure), jnp.asarray(gt), config)) > 1.0
     with pytest.raises(ValueError, match="gt_seg"):
         losses.segmentation_loss(jnp.asarray(logits), jnp.asarray(gt[:, :4]), config)
+
+
+def _motion_match_reference(cost, gap, boxes, labels, bev_hw, radius, weight):
+    """Box by box, bin by bin: the bilinear target of the clipped displacement against
+    log_softmax of the volume at the centre cell."""
+    height, width = bev_hw
+    cell_x, cell_y = 102.4 / width, 102.4 / height
+    span = 2 * radius + 1
+    terms = []
+    for b in range(boxes.shape[0]):
+        for m in range(boxes.shape[1]):
+            box = boxes[b, m]
+            if labels[b, m] < 0 or gap[b] <= 0 or not np.all(np.isfinite(box[7:9])):
+                continue
+            col = int(np.floor((box[0] + 51.2) / cell_x))
+            row = int(np.floor((box[1] + 51.2) / cell_y))
+            if not (0 <= col < width and 0 <= row < height):
+                continue
+            d_row = np.clip(box[8] * gap[b] / cell_y, -radius, radius)
+            d_col = np.clip(box[7] * gap[b] / cell_x, -radius, radius)
+            logits = cost[b, row * width + col].astype(np.float64)
+            log_p = logits - np.log(np.sum(np.exp(logits - logits.max()))) - logits.max()
+            ce = 0.0
+            for i, dy in enumerate(range(-radius, radius + 1)):
+                for j, dx in enumerate(range(-radius, radius + 1)):
+                    w = max(0.0, 1 - abs(dy - d_row)) * max(0.0, 1 - abs(dx - d_col))
+                    ce -= w * log_p[i * span + j]
+            terms.append(ce)
+    return weight * (np.sum(terms) / max(len(terms), 1))
+
+
+def test_motion_match_loss_matches_a_slow_reference(config):
+    """Between-bin, clipped and backward displacements; padding, unknown velocity and a
+    frame without history (gap 0) left out; against a box-by-box loop."""
+    config = config.copy_and_resolve_references()
+    config.model.bev_hw = (10, 12)
+    config.train.loss.motion_match_weight = 0.5
+    rng = np.random.default_rng(0)
+    cost = rng.normal(size=(2, 120, 49)).astype(np.float32)
+    boxes = np.zeros((2, 5, 9), np.float32)
+    boxes[..., 3:6] = (2.0, 4.0, 1.5)
+    boxes[0, :, :2] = [(3.0, 4.0), (-20.0, 30.0), (40.0, -45.0), (0.0, 0.0), (5.0, 5.0)]
+    boxes[0, :, 7:9] = [(25.0, -7.0), (100.0, 3.0), (-12.0, -30.0), (np.nan, np.nan), (1, 1)]
+    boxes[1, :, :2], boxes[1, :, 7:9] = (1.0, 1.0), (10.0, 0.0)
+    labels = np.array([[0, 1, 8, 0, -1], [0, 0, 0, 0, 0]], np.int32)
+    gap = np.array([0.5, 0.0], np.float32)  # example 1 has no history
+    got = losses.motion_match_loss(cost, gap, boxes, labels, config)
+    want = _motion_match_reference(cost, gap, boxes, labels, (10, 12), 3, 0.5)
+    assert float(got) == pytest.approx(want, rel=1e-5)
+    assert want > 0
+
+
+def test_motion_match_loss_is_minimal_at_the_target(config):
+    """A volume whose softmax is the bilinear target has the least loss: here a motion of
+    exactly one cell to the right, for which a sharp logit at that bin gives ~0."""
+    config = config.copy_and_resolve_references()
+    config.train.loss.motion_match_weight = 1.0
+    bev_h, bev_w = config.model.bev_hw
+    cell = 102.4 / bev_w
+    boxes = np.zeros((1, 1, 9), np.float32)
+    boxes[0, 0, 3:6] = (2.0, 4.0, 1.5)
+    boxes[0, 0, :2], boxes[0, 0, 7:9] = (0.5 * cell, 0.5 * cell), (cell / 0.5, 0.0)
+    cost = np.zeros((1, bev_h * bev_w, 49), np.float32)
+    centre = (bev_h // 2) * bev_w + bev_w // 2
+    cost[0, centre, 3 * 7 + 4] = 50.0  # dy = 0, dx = +1
+    loss = losses.motion_match_loss(
+        cost, np.array([0.5], np.float32), boxes, np.zeros((1, 1), np.int32), config
+    )
+    assert float(loss) < 1e-6
+    cost[0, centre, 3 * 7 + 2] = 60.0  # dx = -1 now wins: the loss is large
+    loss = losses.motion_match_loss(
+        cost, np.array([0.5], np.float32), boxes, np.zeros((1, 1), np.int32), config
+    )
+    assert float(loss) > 9.0

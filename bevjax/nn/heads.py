@@ -362,7 +362,9 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
 
     bev [B, H*W, C] (flat index = row * W + col) -> {'logits': [B, H*W, num_classes],
     'velocity': [B, H*W, 2] (m/s, BEV frame; with `velocity`), 'box': [B, H*W, 8] (with
-    `heatmap_box`: `losses.heatmap_box_targets` layout)}, float32. Each output is
+    `heatmap_box`: `losses.heatmap_box_targets` layout), 'motion_cost' [B, H*W, (2r+1)^2]
+    (with `velocity_correlation`: the `bev_correlation` volume, for
+    `losses.motion_match_loss`)}, float32. Each output is
     its own 3x3 conv -> ReLU -> 1x1 conv branch (CenterPoint's separate heads), trained by
     `losses.heatmap_loss`, `losses.heatmap_velocity_loss` and `losses.heatmap_box_loss`.
     It gives every BEV cell a target from the first step, where the DETR head's one-to-one
@@ -439,6 +441,7 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                 cost = bev_correlation(key(x), key(previous), MOTION_RADIUS)
                 displacement = soft_argmax_displacement(cost, MOTION_RADIUS)  # (dy, dx) cells
                 y = jnp.concatenate([y, cost, displacement], axis=-1)
+                outputs["motion_cost"] = cost.reshape(batch, cells, -1).astype(jnp.float32)
                 if self.velocity_from_displacement:
                     measured = displacement_velocity(
                         displacement, history_rate, (height, width), self.pc_range
