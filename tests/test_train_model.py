@@ -37,11 +37,14 @@ def tiny_nano_config():
         grid_mask_prob=0.7,
         heatmap_head=True,  # its losses are normalised over the global batch too
         heatmap_velocity=True,
+        velocity_from_history=True,  # with the correlation volume and its matching loss,
+        velocity_correlation=True,  # normalised over the global batch as well
         heatmap_box=True,
         seg_head=True,  # its loss is a mean over the global batch
         seg_layers=1,
     )
     config.train.batch_size = BATCH
+    config.train.loss.motion_match_weight = 1.0
     config.train.warmup_steps = 2
     config.train.steps = 10
     return config
