@@ -116,6 +116,17 @@ def _cell_centres_np(bev_h: int, bev_w: int, pc_range: Sequence[float]) -> np.nd
     return np.stack([x, y], axis=-1)
 
 
+def bev_cell_size(
+    bev_hw: Sequence[int], pc_range: Sequence[float] = PC_RANGE
+) -> tuple[float, float]:
+    """(cell_x, cell_y) metres of a BEV cell: the range's x extent over W columns, its y
+    extent over H rows."""
+    height, width = (int(v) for v in bev_hw)
+    _check_grid(height, width)
+    x_min, y_min, _, x_max, y_max, _ = _check_range(pc_range)
+    return (x_max - x_min) / width, (y_max - y_min) / height
+
+
 def bev_cell_centres(bev_h: int, bev_w: int, pc_range: Sequence[float] = PC_RANGE) -> jax.Array:
     """BEV cell centres in metres in the BEV frame: `[H*W, 2]` float32 (x from col, y from row)."""
     return jnp.asarray(_cell_centres_np(bev_h, bev_w, pc_range), jnp.float32)

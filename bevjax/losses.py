@@ -283,8 +283,8 @@ def _centre_cells(
     (col [B, M], row [B, M] float32, present [B, M] bool: a real box with a finite
     centre and size whose centre is on the grid, (cell_x, cell_y) metres)."""
     height, width = bev_hw
-    x0, y0, _, x1, y1, _ = (float(v) for v in pc_range)
-    cell_x, cell_y = (x1 - x0) / width, (y1 - y0) / height
+    x0, y0 = float(pc_range[0]), float(pc_range[1])
+    cell_x, cell_y = geometry.bev_cell_size((height, width), pc_range)
     boxes = gt_boxes.astype(jnp.float32)
     col = jnp.floor((boxes[..., 0] - x0) / cell_x)
     row = jnp.floor((boxes[..., 1] - y0) / cell_y)

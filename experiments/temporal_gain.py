@@ -39,7 +39,7 @@ from absl import app, flags
 
 from bevjax import checkpoint as checkpoint_lib
 from bevjax import config as config_lib
-from bevjax import constants, loop
+from bevjax import constants, geometry, loop
 from bevjax import evaluate as evaluate_lib
 from bevjax import predict as predict_lib
 
@@ -111,8 +111,7 @@ def world_motion(config: ml_collections.ConfigDict) -> dict[str, float]:
         previous_time[scene] = time
     speed = np.concatenate(speeds) if speeds else np.zeros(0)
     gap = float(np.median(gaps)) if gaps else float("nan")
-    pc = config.model.pc_range
-    cell = (pc[3] - pc[0]) / config.model.bev_hw[1]
+    cell, _ = geometry.bev_cell_size(config.model.bev_hw, config.model.pc_range)
     step_m = speed * gap
     return {
         "boxes": int(speed.size),
@@ -125,6 +124,11 @@ def world_motion(config: ml_collections.ConfigDict) -> dict[str, float]:
             float(np.median(step_m[speed > 0.5]) / cell) if np.any(speed > 0.5) else 0.0
         ),
     }
+
+
+def _slope(gt: np.ndarray, predicted: np.ndarray) -> float:
+    """Least-squares slope through 0 of predicted on GT values (all components pooled)."""
+    return float(np.sum(gt * predicted) / max(np.sum(gt * gt), 1e-12))
 
 
 def velocity_fit(
@@ -153,7 +157,7 @@ def velocity_fit(
     if not gt_v:
         return {"pairs": 0, "slope": float("nan"), "r2": float("nan")}
     g, p = np.concatenate(gt_v), np.concatenate(pred_v)
-    slope = float(np.dot(g, p) / max(np.dot(g, g), 1e-12))
+    slope = _slope(g, p)
     residual = p - slope * g
     r2 = 1.0 - float(np.sum(residual**2) / max(np.sum((p - p.mean()) ** 2), 1e-12))
     return {"pairs": len(gt_v), "slope": slope, "r2": r2}
@@ -213,7 +217,7 @@ def dense_velocity_at_centres(
             "n": int(sel.sum()),
             "error": float(np.hypot(*(pp - gg).T).mean()) if sel.any() else float("nan"),
             "zero_error": float(speed[sel].mean()) if sel.any() else float("nan"),
-            "slope": float(np.sum(gg * pp) / np.sum(gg * gg)) if np.any(gg) else float("nan"),
+            "slope": _slope(gg, pp) if np.any(gg) else float("nan"),
         }
     return out
 

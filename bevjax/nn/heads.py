@@ -346,10 +346,7 @@ def displacement_velocity(
     history_rate [B] 1/s (None: zeros) -> velocity [B, H, W, 2] (vx, vy) in m/s of the BEV
     frame: columns run along x and rows along y, each cell (x_max - x_min) / W by
     (y_max - y_min) / H metres."""
-    height, width = bev_hw
-    cell = jnp.asarray(
-        [(pc_range[3] - pc_range[0]) / width, (pc_range[4] - pc_range[1]) / height], jnp.float32
-    )
+    cell = jnp.asarray(geometry.bev_cell_size(bev_hw, pc_range), jnp.float32)  # (x, y) m
     if history_rate is None:
         return jnp.zeros(displacement.shape, jnp.float32)
     metres = displacement.astype(jnp.float32)[..., ::-1] * cell[None, None, None]  # (dx, dy) m
