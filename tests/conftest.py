@@ -10,8 +10,18 @@ stays bfloat16), but not across kinds (`int32_array * 0.5` raises).
 
 import os
 
+# The suite's time is mostly XLA compilation of small graphs, so LLVM's optimisation of the
+# CPU kernels is skipped (no fast-math either way, so the numbers do not change): the
+# real-model parity test of test_train_model.py takes 322 s instead of 440 s on 2 cores
+# (293 s with the YNNPACK fusions off as well).
+# XLA:CPU's YNNPACK fusions are off: in jaxlib 0.10.2 on an AVX2 AMD EPYC, the Lift-Splat
+# model's train step segfaults inside YNNPACK's transpose (test_nn_view_transforms.py;
+# README, "Known issues"). Subprocesses started by tests inherit these flags.
 os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+    os.environ.get("XLA_FLAGS", "")
+    + " --xla_force_host_platform_device_count=8"
+    + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    + " --xla_cpu_experimental_ynn_fusion_type="
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
