@@ -15,6 +15,7 @@ MCAP log and writes the detections as one.
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -189,16 +190,21 @@ def validate_state(state: BEVState, config: ml_collections.ConfigDict, batch: in
             )
 
 
-def make_predict_fn(
-    config: ml_collections.ConfigDict,
-) -> Callable[[dict[str, Any], BEVState, dict[str, Any]], tuple[Detections, BEVState]]:
-    """A streaming `predict(variables, state, frame) -> (detections, state')`.
+# The jitted frame step of each recent config (`_jitted_predict`), oldest first.
+_PREDICT_CACHE: collections.OrderedDict[str, Callable] = collections.OrderedDict()
+_PREDICT_CACHE_SIZE = 8
 
-    detections: boxes [B, K, 9] (x, y, z, w, l, h, yaw, vx, vy in the BEV frame), scores
-    [B, K], labels [B, K] int32, valid [B, K] bool, K = config.model.max_detections; with
-    `config.model.seg_head` also seg [B, S, H, W] float32, the BEV map probabilities
-    (`bevjax.constants.SEG_CLASSES`; row = y, column = x of the BEV frame).
-    """
+
+def _jitted_predict(config: ml_collections.ConfigDict) -> Callable:
+    """One `jax.jit` of the frame step + decoding per config: equal configs (by their
+    JSON) share it, so evaluating one model several times (controls, probes, a final eval
+    then a re-evaluation) traces and compiles it once per input shape. The function
+    closes over a copy of the config, so mutating the caller's afterwards changes nothing."""
+    key = config.to_json_best_effort(sort_keys=True)
+    if key in _PREDICT_CACHE:
+        _PREDICT_CACHE.move_to_end(key)
+        return _PREDICT_CACHE[key]
+    config = config.copy_and_resolve_references()
     m = config.model
 
     def predict_jit(variables, state, frame):
@@ -217,7 +223,24 @@ def make_predict_fn(
             detections["seg"] = jax.nn.sigmoid(logits).reshape(*logits.shape[:2], height, width)
         return detections, new_state
 
-    jitted = jax.jit(predict_jit)
+    _PREDICT_CACHE[key] = jitted = jax.jit(predict_jit)
+    while len(_PREDICT_CACHE) > _PREDICT_CACHE_SIZE:
+        _PREDICT_CACHE.popitem(last=False)
+    return jitted
+
+
+def make_predict_fn(
+    config: ml_collections.ConfigDict,
+) -> Callable[[dict[str, Any], BEVState, dict[str, Any]], tuple[Detections, BEVState]]:
+    """A streaming `predict(variables, state, frame) -> (detections, state')`.
+
+    detections: boxes [B, K, 9] (x, y, z, w, l, h, yaw, vx, vy in the BEV frame), scores
+    [B, K], labels [B, K] int32, valid [B, K] bool, K = config.model.max_detections; with
+    `config.model.seg_head` also seg [B, S, H, W] float32, the BEV map probabilities
+    (`bevjax.constants.SEG_CLASSES`; row = y, column = x of the BEV frame). Predict
+    functions of equal configs share one compiled step.
+    """
+    jitted = _jitted_predict(config)
 
     def predict(
         variables: dict[str, Any], state: BEVState, frame: dict[str, Any]

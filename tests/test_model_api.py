@@ -88,6 +88,28 @@ def test_param_labels_freeze_stem_stage_one_and_every_batchnorm():
     assert set(jax.tree.leaves(nano["image_backbone"])) == {"backbone"}
 
 
+def test_predict_functions_of_equal_configs_share_one_jitted_step():
+    """Equal configs (separate objects) get the same jitted step, so a model evaluated
+    again is not traced and compiled again; a changed field gets its own; mutating a
+    config after the fact changes neither; the cache keeps only the recent configs."""
+    from bevjax import predict as predict_lib
+
+    first, same, other = mini.mini_config(), mini.mini_config(), mini.mini_config()
+    other.model.max_detections = 7
+    shared = predict_lib._jitted_predict(first)
+    assert predict_lib._jitted_predict(same) is shared
+    assert predict_lib._jitted_predict(other) is not shared
+    first.model.max_detections = 7  # now equal to `other`, and `same` still maps to `shared`
+    assert predict_lib._jitted_predict(first) is predict_lib._jitted_predict(other)
+    assert predict_lib._jitted_predict(same) is shared
+    for n in range(predict_lib._PREDICT_CACHE_SIZE):
+        variant = mini.mini_config()
+        variant.model.max_detections = 100 + n
+        predict_lib._jitted_predict(variant)
+    assert predict_lib._jitted_predict(mini.mini_config()) is not shared  # evicted
+    assert len(predict_lib._PREDICT_CACHE) == predict_lib._PREDICT_CACHE_SIZE
+
+
 def test_predict_returns_the_detection_contract(mini_config, variables, predict):
     clip = make_clip(np.random.default_rng(0), batch=2, frames=1)
     detections, state = predict(variables, init_state(mini_config, 2), frame_at(clip, 0))
