@@ -174,8 +174,13 @@ def dense_velocity_at_centres(
     them: the held-out frames are streamed (history carried) and the heatmap head's
     velocity is read at each GT centre's cell. Per group ('moving_vehicles' > 0.5 m/s,
     'still_vehicles', 'pedestrians'): the number of boxes `n`, the mean L2 error `error`
-    (m/s), the same with a zero velocity `zero_error` (the mean GT speed) and the slope of
-    predicted on GT velocity (both components pooled). {} for a model without one."""
+    (m/s), the same with a zero velocity `zero_error` (the mean GT speed), the slope of
+    predicted on GT velocity (both components pooled), and `prior_error`: the error of a
+    one-frame predictor that knows each box's direction of travel exactly and gives every
+    box of the group the group's median speed. The synthetic world draws each lane's (and
+    each pedestrian's) speed independently of anything one frame shows, so `prior_error`
+    is the floor of a static model; below it, a model measures motion. {} for a model
+    without one."""
     if not (config.model.heatmap_head and config.model.heatmap_velocity):
         return {}
     import jax
@@ -218,6 +223,11 @@ def dense_velocity_at_centres(
             "error": float(np.hypot(*(pp - gg).T).mean()) if sel.any() else float("nan"),
             "zero_error": float(speed[sel].mean()) if sel.any() else float("nan"),
             "slope": _slope(gg, pp) if np.any(gg) else float("nan"),
+            "prior_error": (
+                float(np.abs(speed[sel] - np.median(speed[sel])).mean())
+                if sel.any()
+                else float("nan")
+            ),
         }
     return out
 
@@ -321,13 +331,18 @@ def markdown(record: Mapping[str, Any]) -> str:
             )
     dense = [r for r in record["runs"] if "dense_moving_vehicles_error" in r]
     if dense:
-        lines += ["", "Dense velocity at the GT centres (m/s; error against zero-velocity error):"]
+        lines += [
+            "",
+            "Dense velocity at the GT centres (m/s; error / zero-velocity error / one-frame "
+            "floor):",
+        ]
         for r in dense:
             groups = ("moving_vehicles", "still_vehicles", "pedestrians")
             lines.append(
                 f"- seed {r['seed']} {r['variant']}: "
                 + "; ".join(
-                    f"{g} {r[f'dense_{g}_error']:.2f} / {r[f'dense_{g}_zero_error']:.2f} "
+                    f"{g} {r[f'dense_{g}_error']:.2f} / {r[f'dense_{g}_zero_error']:.2f} / "
+                    f"{r.get(f'dense_{g}_prior_error', float('nan')):.2f} "
                     f"(slope {r[f'dense_{g}_slope']:.2f}, n {r[f'dense_{g}_n']})"
                     for g in groups
                 )
@@ -351,8 +366,9 @@ def probe_markdown(
     """`dense_velocity_at_centres` of the finished models under `out` (the layout of
     `run`), as a markdown table."""
     lines = [
-        "| seed | model | group | n | error (m/s) | zero-velocity error | slope |",
-        "|---|---|---|---|---|---|---|",
+        "| seed | model | group | n | error (m/s) | zero-velocity error | one-frame floor "
+        "| slope |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for seed in seeds:
         for name, config in variant_configs(preset, steps, seed, overrides).items():
@@ -363,7 +379,7 @@ def probe_markdown(
             for group, r in dense_velocity_at_centres(config, variables).items():
                 lines.append(
                     f"| {seed} | {name} | {group} | {r['n']} | {r['error']:.3f} | "
-                    f"{r['zero_error']:.3f} | {r['slope']:.3f} |"
+                    f"{r['zero_error']:.3f} | {r['prior_error']:.3f} | {r['slope']:.3f} |"
                 )
     return "\n".join(lines) + "\n"
 

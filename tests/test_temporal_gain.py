@@ -116,7 +116,8 @@ def test_history_frames_rebuilds_each_state_from_the_frames_before_it(result, hi
 def test_dense_velocity_probe_rows_and_a_zero_velocity_model(result):
     """Both trained models carry the dense-velocity probe; with the velocity branch's last
     layer zeroed, its error is exactly the zero-velocity error (the GT speed) and its
-    slope 0; the --probe table reads the finished runs."""
+    slope 0, and its one-frame floor is at most the zero-velocity error; the --probe
+    table reads the finished runs."""
     import jax
     import jax.numpy as jnp
 
@@ -140,5 +141,7 @@ def test_dense_velocity_probe_rows_and_a_zero_velocity_model(result):
         if group["n"]:
             assert group["error"] == pytest.approx(group["zero_error"], rel=1e-6)
             assert group["slope"] == 0.0 or group["zero_error"] == 0.0
+            # The median speed minimises the mean absolute speed error: never above zero's.
+            assert 0.0 <= group["prior_error"] <= group["zero_error"] + 1e-9
     table = temporal_gain.probe_markdown(out, [0], 2, "smoke", {"data.root": root})
     assert "| 0 | temporal | moving_vehicles |" in table and "| 0 | static |" in table
