@@ -99,6 +99,9 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # displacement in metres over the time between the two frames, plus the convs'
     # correction: the velocity loss then trains the matching itself (GC-Net's soft-argmin).
     m.velocity_from_displacement = False
+    # ... and with velocity_history_only, that branch reads only the correlation volume and
+    # its displacement, not the two maps: no one-frame prior (the lane's speed) is open to it.
+    m.velocity_history_only = False
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
     # regression heads). With query_init='heatmap' each query starts from its peak's box
@@ -434,6 +437,11 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
     if m.get("velocity_from_displacement", False) and not m.get("velocity_correlation", False):
         raise ValueError(
             "config.model.velocity_from_displacement reads the correlation's displacement: "
+            "set config.model.velocity_correlation=True"
+        )
+    if m.get("velocity_history_only", False) and not m.get("velocity_correlation", False):
+        raise ValueError(
+            "config.model.velocity_history_only reads only the correlation volume: "
             "set config.model.velocity_correlation=True"
         )
     if m.get("velocity_from_history", False) and not (m.heatmap_head and m.heatmap_velocity):

@@ -66,6 +66,7 @@ HISTORY_SWITCHES = (
     "velocity_detached",
     "velocity_correlation",
     "velocity_from_displacement",
+    "velocity_history_only",
 )
 
 VARIANTS = ("temporal", "temporal_history_zeroed", "temporal_velocity_zeroed", "static")

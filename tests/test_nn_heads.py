@@ -310,6 +310,36 @@ def test_correlation_velocity_branch_reads_the_history_locally():
     np.testing.assert_array_equal(none["velocity"], zero["velocity"])
 
 
+def test_history_only_velocity_reads_the_current_bev_only_through_the_match():
+    """`velocity_history_only`: without a history (zero correlation) every current BEV
+    gives the same velocity, so no one-frame prior can be learned; with one, the
+    velocity follows the current BEV (through the correlation), and the logits are the
+    maps' alone."""
+    from bevjax.nn.heads import BEVHeatmapHead
+
+    h, w, c = 12, 13, 8
+    head = BEVHeatmapHead(num_classes=2, embed_dims=c, heatmap_velocity=True,
+                          velocity_from_history=True, velocity_correlation=True,
+                          velocity_history_only=True)  # fmt: skip
+    rng = np.random.default_rng(3)
+    bev, other, history = (
+        jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32) for _ in range(3)
+    )
+    variables = head.init(jax.random.key(0), bev, (h, w), history)
+    # the branch's first conv sees the (2r+1)^2 costs and the 2 displacements only
+    assert variables["params"]["motion_conv"]["kernel"].shape[2] == 7 * 7 + 2
+    blank_a = head.apply(variables, bev, (h, w), None)["velocity"]
+    blank_b = head.apply(variables, other, (h, w), jnp.zeros_like(history))["velocity"]
+    np.testing.assert_allclose(np.asarray(blank_a), np.asarray(blank_b), atol=1e-6)
+    seen_a = head.apply(variables, bev, (h, w), history)
+    seen_b = head.apply(variables, other, (h, w), history)
+    assert np.abs(np.asarray(seen_a["velocity"] - seen_b["velocity"])).max() > 1e-3
+    plain = BEVHeatmapHead(num_classes=2, embed_dims=c)
+    logits = plain.apply({"params": {k: variables["params"][k] for k in ("conv", "logits")}},
+                         bev, (h, w))["logits"]  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(seen_a["logits"]), np.asarray(logits))
+
+
 def test_displacement_velocity_by_hand():
     """(dy, dx) cells over the gap -> (vx, vy) m/s: columns are x, rows are y, each with
     its own cell size (a 25 x 50 grid over 102.4 m: 4.096 m rows, 2.048 m columns)."""

@@ -385,6 +385,11 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     # matching cost is then trained by the velocity loss itself (GC-Net's soft-argmin
     # regression), and a model starts from the motion it measures.
     velocity_from_displacement: bool = False
+    # The branch reads only the history's evidence (the correlation volume and its
+    # soft-argmax displacement), not the two maps themselves: the current BEV then reaches
+    # the velocity only through how well it matches the previous one, so the branch cannot
+    # learn a one-frame prior (the lane's typical speed; docs/temporal_gain.md round 9).
+    velocity_history_only: bool = False
     pc_range: Sequence[float] = constants.PC_RANGE
     # A box per centre cell (`losses.heatmap_box_targets` layout), the queries' priors.
     heatmap_box: bool = False
@@ -430,6 +435,10 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             # 12 m/s object between 0.5 s keyframes on the nano grid (2.05 m cells).
             previous = jnp.zeros_like(x) if history is None else history.reshape(x.shape)
             previous = previous.astype(self.dtype)
+            if self.velocity_history_only and not self.velocity_correlation:
+                raise ValueError(
+                    "velocity_history_only reads the correlation volume: set velocity_correlation"
+                )
             y = jnp.concatenate([x, previous], axis=-1)
             measured = None
             if self.velocity_correlation:
@@ -437,7 +446,10 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                 key = nn.Dense(MOTION_KEY_DIMS, use_bias=False, dtype=self.dtype, name="motion_key")
                 cost = bev_correlation(key(x), key(previous), MOTION_RADIUS)
                 displacement = soft_argmax_displacement(cost, MOTION_RADIUS)  # (dy, dx) cells
-                y = jnp.concatenate([y, cost, displacement], axis=-1)
+                evidence = [cost, displacement]
+                y = jnp.concatenate(
+                    evidence if self.velocity_history_only else [y, *evidence], axis=-1
+                )
                 outputs["motion_cost"] = cost.reshape(batch, cells, -1).astype(jnp.float32)
                 if self.velocity_from_displacement:
                     measured = displacement_velocity(
