@@ -101,6 +101,8 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.velocity_from_displacement = False
     # ... and with velocity_history_only, that branch reads only the correlation volume and
     # its displacement, not the two maps: no one-frame prior (the lane's speed) is open to it.
+    # Temporal nano, 1200 steps, seed 0: mAVE 3.37 (2.60 with train.loss.motion_match_weight
+    # 1.0) against 1.70 with the maps (docs/temporal_gain.md round 9). Off.
     m.velocity_history_only = False
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
