@@ -104,6 +104,11 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # Temporal nano, 1200 steps, seed 0: mAVE 3.37 (2.60 with train.loss.motion_match_weight
     # 1.0) against 1.70 with the maps (docs/temporal_gain.md round 9). Off.
     m.velocity_history_only = False
+    # ... and with motion_match_source='heatmap', the correlation compares the two maps'
+    # class heatmaps (the centre logits of the current and of the previous BEV) instead of
+    # a learned projection of the maps: the current BEV has the history mixed in by TSA,
+    # its heatmap peaks only where the objects are now (CenterTrack's previous heatmap).
+    m.motion_match_source = "bev"
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
     # regression heads). With query_init='heatmap' each query starts from its peak's box
@@ -383,6 +388,7 @@ BACKBONE_STYLES = ("pytorch", "caffe")
 HISTORY_ALIGNMENTS = ("exact", "reference")
 CAN_BUS_MODES = ("relative", "reference")
 QUERY_INITS = ("learned", "heatmap")
+MOTION_MATCH_SOURCES = ("bev", "heatmap")
 DTYPES = ("float32", "bfloat16")
 SCA_MODES = ("local", "points", "global")
 OFFSETS_FROM = ("query_and_history", "query")
@@ -440,6 +446,14 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
         raise ValueError(
             "config.model.velocity_from_displacement reads the correlation's displacement: "
             "set config.model.velocity_correlation=True"
+        )
+    _one_of("model.motion_match_source", m.get("motion_match_source", "bev"), MOTION_MATCH_SOURCES)
+    if m.get("motion_match_source", "bev") == "heatmap" and not m.get(
+        "velocity_correlation", False
+    ):
+        raise ValueError(
+            "config.model.motion_match_source='heatmap' chooses what the correlation volume "
+            "compares: set config.model.velocity_correlation=True"
         )
     if m.get("velocity_history_only", False) and not m.get("velocity_correlation", False):
         raise ValueError(

@@ -103,6 +103,7 @@ class BEVFormer(nn.Module, kw_only=True):
     velocity_correlation: bool = False  # ... which also reads the two maps' correlation
     velocity_from_displacement: bool = False  # ... whose soft-argmax motion it starts from
     velocity_history_only: bool = False  # ... which reads only the correlation, not the maps
+    motion_match_source: str = "bev"  # ... correlating the maps ('bev') or their heatmaps
     heatmap_box: bool = False  # ... and a box per centre cell (the queries' priors)
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)

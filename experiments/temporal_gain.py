@@ -2,6 +2,7 @@ r"""Does the history pay off? Temporal vs static nano, with controls, over sever
 
   python -m experiments.temporal_gain --seeds 3 --out runs/temporal_gain
   python -m experiments.temporal_gain --seeds 1 --steps 4 --preset smoke --out /tmp/tg
+  python -m experiments.temporal_gain --seeds 1 --models temporal --out runs/tg_temporal
 
 For each seed (the model initialisation and the data order; the synthetic world is the
 same), trains the temporal model and the static one (BEVFormer-S: `model.temporal=False`,
@@ -52,6 +53,12 @@ def _define_flags() -> None:
     flags.DEFINE_enum("preset", "nano", ("nano", "smoke"), "Synthetic preset.")
     flags.DEFINE_string("out", None, "Output directory.")
     flags.DEFINE_multi_string("set", [], "KEY=VALUE config override for both models.")
+    flags.DEFINE_list(
+        "models",
+        list(MODELS),
+        "Which models to train and evaluate (temporal, static); one alone gives no ratio "
+        "between them, only its own controls.",
+    )
     flags.DEFINE_bool(
         "probe",
         False,
@@ -69,6 +76,7 @@ HISTORY_SWITCHES = (
     "velocity_history_only",
 )
 
+MODELS = ("temporal", "static")
 VARIANTS = ("temporal", "temporal_history_zeroed", "temporal_velocity_zeroed", "static")
 
 
@@ -91,6 +99,7 @@ def variant_configs(
             # keeps the rest (e.g. the dense velocity branch on its BEV alone).
             for switch in HISTORY_SWITCHES:
                 config.model[switch] = False
+            config.model.motion_match_source = "bev"
             config.train.loss.motion_match_weight = 0.0  # no correlation volume to train
         configs[name] = config
     return configs
@@ -234,12 +243,22 @@ def dense_velocity_at_centres(
 
 
 def run_seed(
-    preset: str, steps: int, seed: int, out: str, overrides: Mapping[str, Any] | None = None
+    preset: str,
+    steps: int,
+    seed: int,
+    out: str,
+    overrides: Mapping[str, Any] | None = None,
+    models: Sequence[str] = MODELS,
 ) -> list[dict[str, Any]]:
-    """Train both models of one seed (or reuse finished runs) and evaluate the variants."""
+    """Train the models of one seed (or reuse finished runs) and evaluate the variants."""
+    unknown = sorted(set(models) - set(MODELS))
+    if unknown or not models:
+        raise ValueError(f"models must be a non-empty subset of {MODELS}, got {list(models)}")
     configs = variant_configs(preset, steps, seed, overrides)
     rows = []
     for name, config in configs.items():
+        if name not in models:
+            continue
         workdir = os.path.join(out, f"seed_{seed}", name)
         loop.train_and_evaluate(config, workdir)
         variables, _ = checkpoint_lib.load_variables(os.path.join(workdir, "checkpoints"), config)
@@ -391,6 +410,7 @@ def run(
     out: str,
     preset: str = "nano",
     overrides: Mapping[str, Any] | None = None,
+    models: Sequence[str] = MODELS,
 ) -> dict[str, Any]:
     """Every seed, then DIR/results.json and results.md (rewritten after each seed,
     atomically, so a partial file says which seeds it holds)."""
@@ -400,11 +420,12 @@ def run(
         "preset": preset,
         "config": json.loads(config.to_json()),
         "steps": int(steps),
+        "models": list(models),
         "seeds": [],
         "runs": [],
     }
     for seed in seeds:
-        record["runs"] += run_seed(preset, steps, seed, out, overrides)
+        record["runs"] += run_seed(preset, steps, seed, out, overrides, models)
         record["seeds"].append(int(seed))
         if "world_motion" not in record:
             record["world_motion"] = world_motion(config)
@@ -429,7 +450,8 @@ def main(argv):
         print(probe_markdown(values.out, list(range(values.seeds)), values.steps, values.preset,
                              overrides))  # fmt: skip
         return
-    record = run(list(range(values.seeds)), values.steps, values.out, values.preset, overrides)
+    record = run(list(range(values.seeds)), values.steps, values.out, values.preset, overrides,
+                 values.models)  # fmt: skip
     print(markdown(record))
 
 

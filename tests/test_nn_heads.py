@@ -340,6 +340,51 @@ def test_history_only_velocity_reads_the_current_bev_only_through_the_match():
     np.testing.assert_array_equal(np.asarray(seen_a["logits"]), np.asarray(logits))
 
 
+def test_heatmap_match_correlates_the_two_heatmaps():
+    """`motion_match_source='heatmap'`: the cost volume is the learned temperature times
+    `bev_correlation` of the current heatmap and the heatmap of the previous BEV (the
+    same centre logits applied to each, independently recomputed here); no history gives
+    a zero cost (not a uniform background match), and the matching does not train the
+    centre logits (stop_gradient)."""
+    from bevjax.nn.heads import MOTION_RADIUS, BEVHeatmapHead, bev_correlation
+
+    h, w, c = 11, 12, 8
+    head = BEVHeatmapHead(num_classes=3, embed_dims=c, heatmap_velocity=True,
+                          velocity_from_history=True, velocity_correlation=True,
+                          velocity_history_only=True, motion_match_source="heatmap")  # fmt: skip
+    rng = np.random.default_rng(5)
+    bev, history = (jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32) for _ in range(2))
+    variables = head.init(jax.random.key(0), bev, (h, w), history)
+    assert "motion_key" not in variables["params"]
+    out = head.apply(variables, bev, (h, w), history)
+    plain = BEVHeatmapHead(num_classes=3, embed_dims=c)
+    centre = {"params": {k: variables["params"][k] for k in ("conv", "logits")}}
+
+    def heatmap(maps):
+        return jax.nn.sigmoid(plain.apply(centre, maps, (h, w))["logits"]).reshape(-1, h, w, 3)
+
+    temperature = np.exp(float(variables["params"]["motion_log_temperature"]))
+    np.testing.assert_allclose(temperature, 20.0, rtol=1e-6)
+    expected = temperature * bev_correlation(heatmap(bev), heatmap(history), MOTION_RADIUS)
+    expected = np.asarray(expected).reshape(2, h * w, -1)
+    np.testing.assert_allclose(np.asarray(out["motion_cost"]), expected, rtol=1e-5, atol=1e-6)
+    empty = head.apply(variables, bev, (h, w), None)
+    np.testing.assert_array_equal(np.asarray(empty["motion_cost"]), 0.0)
+
+    def match_cost(params):
+        cost = head.apply({"params": params}, bev, (h, w), history)["motion_cost"]
+        return jnp.sum(cost**2)
+
+    grads = jax.grad(match_cost)(variables["params"])
+    assert float(jnp.abs(grads["motion_log_temperature"])) > 0
+    for name in ("conv", "logits"):
+        assert all(float(jnp.abs(g).max()) == 0 for g in jax.tree.leaves(grads[name]))
+    with pytest.raises(ValueError, match="'bev' or 'heatmap'"):
+        BEVHeatmapHead(num_classes=3, embed_dims=c, motion_match_source="flow").init(
+            jax.random.key(0), bev, (h, w)
+        )
+
+
 def test_displacement_velocity_by_hand():
     """(dy, dx) cells over the gap -> (vx, vy) m/s: columns are x, rows are y, each with
     its own cell size (a 25 x 50 grid over 102.4 m: 4.096 m rows, 2.048 m columns)."""

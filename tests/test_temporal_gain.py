@@ -62,11 +62,13 @@ def test_history_switches_stay_off_in_the_static_model():
         "model.heatmap_velocity": True,
         "model.velocity_from_history": True,
         "model.velocity_correlation": True,
+        "model.motion_match_source": "heatmap",
     }
     configs = temporal_gain.variant_configs("smoke", 3, seed=0, overrides=overrides)
     static, temporal = configs["static"].model, configs["temporal"].model
     assert temporal.velocity_from_history and temporal.velocity_correlation
     assert not static.velocity_from_history and not static.velocity_correlation
+    assert temporal.motion_match_source == "heatmap" and static.motion_match_source == "bev"
     assert static.heatmap_velocity and temporal.heatmap_velocity
     for config in configs.values():
         config_lib.validate(config)
@@ -145,3 +147,18 @@ def test_dense_velocity_probe_rows_and_a_zero_velocity_model(result):
             assert 0.0 <= group["prior_error"] <= group["zero_error"] + 1e-9
     table = temporal_gain.probe_markdown(out, [0], 2, "smoke", {"data.root": root})
     assert "| 0 | temporal | moving_vehicles |" in table and "| 0 | static |" in table
+
+
+def test_one_model_alone_reuses_its_run_and_has_only_its_controls(result):
+    """--models temporal: the finished temporal run is evaluated again (not retrained),
+    with its two controls and no static row; an unknown model name is refused."""
+    out, record = result
+    root = record["config"]["data"]["root"]
+    rows = temporal_gain.run_seed("smoke", 2, 0, out, {"data.root": root}, models=["temporal"])
+    assert sorted(r["variant"] for r in rows) == sorted(
+        ["temporal", "temporal_history_zeroed", "temporal_velocity_zeroed"]
+    )
+    first = {r["variant"]: r["NDS"] for r in record["runs"]}
+    assert all(r["NDS"] == pytest.approx(first[r["variant"]]) for r in rows)
+    with pytest.raises(ValueError, match="subset of"):
+        temporal_gain.run_seed("smoke", 2, 0, out, {"data.root": root}, models=["dynamic"])

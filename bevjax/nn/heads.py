@@ -298,6 +298,9 @@ HEATMAP_BIAS_INIT = -2.19
 # 32 channels.
 MOTION_RADIUS = 3
 MOTION_KEY_DIMS = 32
+# Initial scale of the heatmap correlation (`motion_match_source='heatmap'`): two
+# probability-0.5 peaks in one of 10 classes give a cost of 0.25 / sqrt(10) x 20 = 1.6.
+MOTION_HEATMAP_TEMPERATURE = 20.0
 
 
 def bev_correlation(current: jax.Array, previous: jax.Array, radius: int) -> jax.Array:
@@ -390,6 +393,13 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     # the velocity only through how well it matches the previous one, so the branch cannot
     # learn a one-frame prior (the lane's typical speed; docs/temporal_gain.md round 9).
     velocity_history_only: bool = False
+    # What the correlation compares: 'bev', a learned 32-d projection of the two maps;
+    # 'heatmap', the class heatmaps of the two maps (this head's centre logits applied to
+    # the previous BEV too, as sigmoid probabilities under stop_gradient, times a learned
+    # temperature): CenterTrack's previous-frame heatmap, matched instead of stacked. The
+    # current BEV has the history mixed in by temporal self-attention; its heatmap is
+    # trained to peak only where the objects are now.
+    motion_match_source: str = "bev"
     pc_range: Sequence[float] = constants.PC_RANGE
     # A box per centre cell (`losses.heatmap_box_targets` layout), the queries' priors.
     heatmap_box: bool = False
@@ -416,19 +426,25 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             )
         x = bev.reshape(batch, height, width, channels).astype(self.dtype)
 
-        def branch(name: str, conv: str, out: int, bias_init=nn.initializers.zeros) -> jax.Array:
-            y = nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name=conv)
-            y = nn.Conv(out, (1, 1), bias_init=bias_init, dtype=self.dtype, name=name)(
-                nn.relu(y(x))
-            )
-            return y.reshape(batch, cells, out).astype(jnp.float32)
+        def branch(name: str, conv: str, out: int, bias_init=nn.initializers.zeros):
+            """The conv -> ReLU -> 1x1 conv branch as a function of its [B, H, W, C] input."""
+            hidden = nn.Conv(self.embed_dims, (3, 3), padding=1, dtype=self.dtype, name=conv)
+            head = nn.Conv(out, (1, 1), bias_init=bias_init, dtype=self.dtype, name=name)
+            return lambda inputs: head(nn.relu(hidden(inputs)))
 
-        outputs = {
-            # (parameter names 'conv' / 'logits' as before the velocity branch existed)
-            "logits": branch(
-                "logits", "conv", self.num_classes, nn.initializers.constant(HEATMAP_BIAS_INIT)
+        def flat(y: jax.Array) -> jax.Array:
+            return y.reshape(batch, cells, y.shape[-1]).astype(jnp.float32)
+
+        if self.motion_match_source not in ("bev", "heatmap"):
+            raise ValueError(
+                f"motion_match_source must be 'bev' or 'heatmap', got {self.motion_match_source!r}"
             )
-        }
+        # (parameter names 'conv' / 'logits' as before the velocity branch existed)
+        centre_logits = branch(
+            "logits", "conv", self.num_classes, nn.initializers.constant(HEATMAP_BIAS_INIT)
+        )
+        logits = centre_logits(x)
+        outputs = {"logits": flat(logits)}
         if self.heatmap_velocity and self.velocity_from_history:
             # The current and the aligned previous BEV side by side, then a 3x3 conv and a
             # 3x3 conv of dilation 2: a receptive field of +-3 cells, the displacement of a
@@ -442,9 +458,27 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             y = jnp.concatenate([x, previous], axis=-1)
             measured = None
             if self.velocity_correlation:
-                # One projection for both maps, no bias: a zero history matches nothing.
-                key = nn.Dense(MOTION_KEY_DIMS, use_bias=False, dtype=self.dtype, name="motion_key")
-                cost = bev_correlation(key(x), key(previous), MOTION_RADIUS)
+                if self.motion_match_source == "heatmap":
+                    # A zero history (none there) matches nothing, not a uniform background.
+                    present = jnp.any(previous != 0, axis=(1, 2, 3))[:, None, None, None]
+                    now = jax.nn.sigmoid(jax.lax.stop_gradient(logits).astype(jnp.float32))
+                    then = jax.nn.sigmoid(
+                        jax.lax.stop_gradient(centre_logits(previous)).astype(jnp.float32)
+                    )
+                    log_temperature = self.param(
+                        "motion_log_temperature",
+                        nn.initializers.constant(np.log(MOTION_HEATMAP_TEMPERATURE)),
+                        (),
+                    )
+                    cost = jnp.exp(log_temperature) * bev_correlation(
+                        now, jnp.where(present, then, 0.0), MOTION_RADIUS
+                    )
+                else:
+                    # One projection for both maps, no bias: a zero history matches nothing.
+                    key = nn.Dense(
+                        MOTION_KEY_DIMS, use_bias=False, dtype=self.dtype, name="motion_key"
+                    )
+                    cost = bev_correlation(key(x), key(previous), MOTION_RADIUS)
                 displacement = soft_argmax_displacement(cost, MOTION_RADIUS)  # (dy, dx) cells
                 evidence = [cost, displacement]
                 y = jnp.concatenate(
@@ -472,14 +506,14 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                 velocity = velocity + measured.reshape(batch, cells, 2)
             outputs["velocity"] = velocity
         elif self.heatmap_velocity:
-            outputs["velocity"] = branch("velocity", "velocity_conv", 2)
+            outputs["velocity"] = flat(branch("velocity", "velocity_conv", 2)(x))
         if self.heatmap_box:
             # Offsets start at the cell's centre, the rest at 0 (1 m sizes, no yaw).
             def box_bias(key, shape, dtype=jnp.float32):
                 del key
                 return jnp.zeros(shape, dtype).at[:2].set(0.5)
 
-            outputs["box"] = branch("box", "box_conv", 8, box_bias)
+            outputs["box"] = flat(branch("box", "box_conv", 8, box_bias)(x))
         return outputs
 
 
