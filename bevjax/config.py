@@ -108,6 +108,9 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # class heatmaps (the centre logits of the current and of the previous BEV) instead of
     # a learned projection of the maps: the current BEV has the history mixed in by TSA,
     # its heatmap peaks only where the objects are now (CenterTrack's previous heatmap).
+    # With velocity_history_only, 1200 steps, seed 0: 6.49 m/s on moving vehicles against
+    # 6.27 for the BEV match; on this grid a cell-level match cannot measure the motion
+    # (docs/temporal_gain.md round 10). Off.
     m.motion_match_source = "bev"
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's

@@ -189,8 +189,13 @@ def dense_velocity_at_centres(
     one-frame predictor that knows each box's direction of travel exactly and gives every
     box of the group the group's median speed. The synthetic world draws each lane's (and
     each pedestrian's) speed independently of anything one frame shows, so `prior_error`
-    is the floor of a static model; below it, a model measures motion. {} for a model
-    without one."""
+    is the floor of a static model; below it, a model measures motion. With a correlation
+    volume (`model.velocity_correlation`), also where the match itself points, over the
+    frames that have a history: `match_error` the mean L2 distance (cells) of the cost's
+    argmax displacement from the GT displacement since the previous keyframe (velocity x
+    gap / cell size), `match_zero_error` the same for displacement 0, `match_slope` the
+    soft-argmax displacement's slope on the GT one. {} for a model without a dense
+    velocity branch."""
     if not (config.model.heatmap_head and config.model.heatmap_velocity):
         return {}
     import jax
@@ -204,7 +209,12 @@ def dense_velocity_at_centres(
     state = predict_lib.init_state(config, 1)
     vehicles = [common.CLASS_NAMES.index(n) for n in VEHICLE_CLASSES]
     pedestrian = common.CLASS_NAMES.index("pedestrian")
+    from bevjax.nn.heads import MOTION_RADIUS, soft_argmax_displacement
+
+    cell_x, cell_y = geometry.bev_cell_size(tuple(m.bev_hw), m.pc_range)
+    span = 2 * MOTION_RADIUS + 1
     gt_v, pred_v, labels = [], [], []
+    match_gt, match_arg, match_soft, match_labels, match_speed = [], [], [], [], []
     for batch in evaluate_lib.eval_frames(config):
         outputs, state = step(variables, state, predict_lib.model_inputs(batch))
         boxes = np.asarray(batch["gt_boxes"], np.float32)[:1]
@@ -217,6 +227,16 @@ def dense_velocity_at_centres(
         gt_v.append(boxes[0, keep, 7:9])
         pred_v.append(np.asarray(outputs["bev_velocity"])[0, cell[keep]])
         labels.append(label[0, keep])
+        gap = float(np.asarray(outputs.get("history_gap", [0.0]))[0])
+        if "bev_motion_cost" in outputs and gap > 0:
+            cost = np.asarray(outputs["bev_motion_cost"])[0, cell[keep]]  # [n, span^2]
+            rows, cols = np.divmod(cost.argmax(-1), span)
+            match_arg.append(np.stack([rows, cols], -1) - MOTION_RADIUS)
+            match_soft.append(np.asarray(soft_argmax_displacement(cost, MOTION_RADIUS)))
+            v = boxes[0, keep, 7:9]
+            match_gt.append(np.stack([v[:, 1] * gap / cell_y, v[:, 0] * gap / cell_x], -1))
+            match_labels.append(label[0, keep])
+            match_speed.append(np.hypot(v[:, 0], v[:, 1]))
     g, p, label = (np.concatenate(a) for a in (gt_v, pred_v, labels))
     speed = np.hypot(g[:, 0], g[:, 1])
     vehicle = np.isin(label, vehicles)
@@ -225,6 +245,16 @@ def dense_velocity_at_centres(
         "still_vehicles": vehicle & (speed <= 0.5),
         "pedestrians": label == pedestrian,
     }
+    if match_gt:
+        mg, ma, ms, ml, m_speed = (
+            np.concatenate(a) for a in (match_gt, match_arg, match_soft, match_labels, match_speed)
+        )
+        m_vehicle = np.isin(ml, vehicles)
+        match_groups = {
+            "moving_vehicles": m_vehicle & (m_speed > 0.5),
+            "still_vehicles": m_vehicle & (m_speed <= 0.5),
+            "pedestrians": ml == pedestrian,
+        }
     out = {}
     for name, sel in groups.items():
         gg, pp = g[sel], p[sel]
@@ -239,6 +269,14 @@ def dense_velocity_at_centres(
                 else float("nan")
             ),
         }
+        if match_gt and match_groups[name].any():
+            mine = match_groups[name]
+            out[name].update({
+                "match_n": int(mine.sum()),
+                "match_error": float(np.hypot(*(ma[mine] - mg[mine]).T).mean()),
+                "match_zero_error": float(np.hypot(*mg[mine].T).mean()),
+                "match_slope": _slope(mg[mine], ms[mine]) if np.any(mg[mine]) else float("nan"),
+            })  # fmt: skip
     return out
 
 
@@ -316,6 +354,11 @@ def summarise(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _number(value: float | None) -> float:
+    """A metric as stored (a results file writes NaN as null) back as a float."""
+    return float("nan") if value is None else float(value)
+
+
 def markdown(record: Mapping[str, Any]) -> str:
     seeds, summary = record["seeds"], record["summary"]
     lines = [
@@ -361,10 +404,30 @@ def markdown(record: Mapping[str, Any]) -> str:
             lines.append(
                 f"- seed {r['seed']} {r['variant']}: "
                 + "; ".join(
-                    f"{g} {r[f'dense_{g}_error']:.2f} / {r[f'dense_{g}_zero_error']:.2f} / "
+                    f"{g} {_number(r[f'dense_{g}_error']):.2f} / "
+                    f"{r[f'dense_{g}_zero_error']:.2f} / "
                     f"{r.get(f'dense_{g}_prior_error', float('nan')):.2f} "
-                    f"(slope {r[f'dense_{g}_slope']:.2f}, n {r[f'dense_{g}_n']})"
+                    f"(slope {_number(r[f'dense_{g}_slope']):.2f}, n {r[f'dense_{g}_n']})"
                     for g in groups
+                )
+            )
+        matched = [r for r in dense if "dense_moving_vehicles_match_error" in r]
+        if matched:
+            lines += [
+                "",
+                "Where the correlation volume points at the GT centres (cells; argmax "
+                "displacement error / error of displacement 0, soft-argmax slope):",
+            ]
+        for r in matched:
+            lines.append(
+                f"- seed {r['seed']} {r['variant']}: "
+                + "; ".join(
+                    f"{g} {_number(r[f'dense_{g}_match_error']):.2f} / "
+                    f"{r[f'dense_{g}_match_zero_error']:.2f} "
+                    f"(slope {_number(r[f'dense_{g}_match_slope']):.2f}, "
+                    f"n {r[f'dense_{g}_match_n']})"
+                    for g in groups
+                    if f"dense_{g}_match_n" in r
                 )
             )
     motion = record.get("world_motion")
@@ -382,16 +445,20 @@ def probe_markdown(
     steps: int,
     preset: str = "nano",
     overrides: Mapping[str, Any] | None = None,
+    models: Sequence[str] = MODELS,
 ) -> str:
     """`dense_velocity_at_centres` of the finished models under `out` (the layout of
-    `run`), as a markdown table."""
+    `run`), as a markdown table (the match columns empty for a model without a
+    correlation volume)."""
     lines = [
         "| seed | model | group | n | error (m/s) | zero-velocity error | one-frame floor "
-        "| slope |",
-        "|---|---|---|---|---|---|---|---|",
+        "| slope | match error (cells) | zero-displacement error | match slope |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for seed in seeds:
         for name, config in variant_configs(preset, steps, seed, overrides).items():
+            if name not in models:
+                continue
             workdir = os.path.join(out, f"seed_{seed}", name)
             loop.check_run_config(config, workdir)
             checkpoints = os.path.join(workdir, "checkpoints")
@@ -399,7 +466,12 @@ def probe_markdown(
             for group, r in dense_velocity_at_centres(config, variables).items():
                 lines.append(
                     f"| {seed} | {name} | {group} | {r['n']} | {r['error']:.3f} | "
-                    f"{r['zero_error']:.3f} | {r['prior_error']:.3f} | {r['slope']:.3f} |"
+                    f"{r['zero_error']:.3f} | {r['prior_error']:.3f} | {r['slope']:.3f} | "
+                    + " | ".join(
+                        f"{r[k]:.3f}" if k in r else ""
+                        for k in ("match_error", "match_zero_error", "match_slope")
+                    )
+                    + " |"
                 )
     return "\n".join(lines) + "\n"
 
@@ -448,7 +520,7 @@ def main(argv):
     overrides = config_lib.parse_overrides(values.set)
     if values.probe:
         print(probe_markdown(values.out, list(range(values.seeds)), values.steps, values.preset,
-                             overrides))  # fmt: skip
+                             overrides, values.models))  # fmt: skip
         return
     record = run(list(range(values.seeds)), values.steps, values.out, values.preset, overrides,
                  values.models)  # fmt: skip

@@ -149,6 +149,37 @@ def test_dense_velocity_probe_rows_and_a_zero_velocity_model(result):
     assert "| 0 | temporal | moving_vehicles |" in table and "| 0 | static |" in table
 
 
+def test_match_probe_of_a_blank_correlation_by_hand(result):
+    """With the correlation's key projection zeroed every cost is 0: the soft-argmax
+    displacement is 0 (match slope 0), the argmax is channel 0, i.e. (-3, -3) cells, so
+    still vehicles (GT displacement 0) are 3 sqrt(2) cells off, and their
+    zero-displacement error is 0."""
+    import jax
+    import jax.numpy as jnp
+
+    from bevjax import checkpoint as checkpoint_lib
+
+    out, record = result
+    root = record["config"]["data"]["root"]
+    config = temporal_gain.variant_configs("smoke", 2, seed=0, overrides={"data.root": root})[
+        "temporal"
+    ]
+    variables, _ = checkpoint_lib.load_variables(
+        os.path.join(out, "seed_0", "temporal", "checkpoints"), config
+    )
+    params = jax.tree.map(jnp.asarray, variables["params"])
+    params["heatmap"]["motion_key"] = jax.tree.map(jnp.zeros_like, params["heatmap"]["motion_key"])
+    probe = temporal_gain.dense_velocity_at_centres(config, {**variables, "params": params})
+    groups = [g for g in probe.values() if g.get("match_n")]
+    assert groups, "the smoke world's held-out frames have objects with a history"
+    for group in groups:
+        assert abs(group["match_slope"]) < 1e-6 or group["match_zero_error"] == 0.0
+    still = probe["still_vehicles"]
+    if still.get("match_n"):
+        assert still["match_zero_error"] == 0.0
+        assert still["match_error"] == pytest.approx(3 * 2**0.5, rel=1e-6)
+
+
 def test_one_model_alone_reuses_its_run_and_has_only_its_controls(result):
     """--models temporal: the finished temporal run is evaluated again (not retrained),
     with its two controls and no static row; an unknown model name is refused."""
