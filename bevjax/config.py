@@ -435,34 +435,22 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
     _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
     _one_of("model.can_bus_mode", m.can_bus_mode, CAN_BUS_MODES)
     _one_of("model.query_init", m.get("query_init", "learned"), QUERY_INITS)
-    if m.get("velocity_detached", False) and not m.get("velocity_from_history", False):
-        raise ValueError(
-            "config.model.velocity_detached applies to the history-reading velocity branch: "
-            "set config.model.velocity_from_history=True"
-        )
-    if m.get("velocity_correlation", False) and not m.get("velocity_from_history", False):
-        raise ValueError(
-            "config.model.velocity_correlation applies to the history-reading velocity "
-            "branch: set config.model.velocity_from_history=True"
-        )
-    if m.get("velocity_from_displacement", False) and not m.get("velocity_correlation", False):
-        raise ValueError(
-            "config.model.velocity_from_displacement reads the correlation's displacement: "
-            "set config.model.velocity_correlation=True"
-        )
     _one_of("model.motion_match_source", m.get("motion_match_source", "bev"), MOTION_MATCH_SOURCES)
-    if m.get("motion_match_source", "bev") == "heatmap" and not m.get(
-        "velocity_correlation", False
-    ):
-        raise ValueError(
-            "config.model.motion_match_source='heatmap' chooses what the correlation volume "
-            "compares: set config.model.velocity_correlation=True"
-        )
-    if m.get("velocity_history_only", False) and not m.get("velocity_correlation", False):
-        raise ValueError(
-            "config.model.velocity_history_only reads only the correlation volume: "
-            "set config.model.velocity_correlation=True"
-        )
+    # Switches of the history-reading velocity branch that refine another switch.
+    for setting, active, needed, reason in (
+        ("velocity_detached", m.get("velocity_detached", False), "velocity_from_history",
+         "applies to the history-reading velocity branch"),
+        ("velocity_correlation", m.get("velocity_correlation", False), "velocity_from_history",
+         "applies to the history-reading velocity branch"),
+        ("velocity_from_displacement", m.get("velocity_from_displacement", False),
+         "velocity_correlation", "reads the correlation's displacement"),
+        ("motion_match_source='heatmap'", m.get("motion_match_source", "bev") == "heatmap",
+         "velocity_correlation", "chooses what the correlation volume compares"),
+        ("velocity_history_only", m.get("velocity_history_only", False),
+         "velocity_correlation", "reads only the correlation volume"),
+    ):  # fmt: skip
+        if active and not m.get(needed, False):
+            raise ValueError(f"config.model.{setting} {reason}: set config.model.{needed}=True")
     if m.get("velocity_from_history", False) and not (m.heatmap_head and m.heatmap_velocity):
         raise ValueError(
             "config.model.velocity_from_history feeds the history to the heatmap head's "

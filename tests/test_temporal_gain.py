@@ -115,30 +115,38 @@ def test_history_frames_rebuilds_each_state_from_the_frames_before_it(result, hi
         assert np.all(got[len(expected) :] == -1.0)
 
 
+def _probe_with_zeroed(result, layer: str) -> dict:
+    """`dense_velocity_at_centres` of the smoke run's temporal model with the heatmap
+    head's `layer` (its kernel and bias) set to zero."""
+    import jax
+    import jax.numpy as jnp
+
+    from bevjax import checkpoint as checkpoint_lib
+
+    out, record = result
+    root = record["config"]["data"]["root"]
+    config = temporal_gain.variant_configs("smoke", 2, seed=0, overrides={"data.root": root})[
+        "temporal"
+    ]
+    variables, _ = checkpoint_lib.load_variables(
+        os.path.join(out, "seed_0", "temporal", "checkpoints"), config
+    )
+    params = jax.tree.map(jnp.asarray, variables["params"])
+    params["heatmap"][layer] = jax.tree.map(jnp.zeros_like, params["heatmap"][layer])
+    return temporal_gain.dense_velocity_at_centres(config, {**variables, "params": params})
+
+
 def test_dense_velocity_probe_rows_and_a_zero_velocity_model(result):
     """Both trained models carry the dense-velocity probe; with the velocity branch's last
     layer zeroed, its error is exactly the zero-velocity error (the GT speed) and its
     slope 0, and its one-frame floor is at most the zero-velocity error; the --probe
     table reads the finished runs."""
-    import jax
-    import jax.numpy as jnp
-
     out, record = result
     for run in record["runs"]:
         if run["variant"] in ("temporal", "static"):
             assert run["dense_moving_vehicles_n"] + run["dense_still_vehicles_n"] > 0
+    probe = _probe_with_zeroed(result, "velocity")
     root = record["config"]["data"]["root"]
-    config = temporal_gain.variant_configs("smoke", 2, seed=0, overrides={"data.root": root})[
-        "temporal"
-    ]
-    from bevjax import checkpoint as checkpoint_lib
-
-    variables, _ = checkpoint_lib.load_variables(
-        os.path.join(out, "seed_0", "temporal", "checkpoints"), config
-    )
-    params = jax.tree.map(jnp.asarray, variables["params"])
-    params["heatmap"]["velocity"] = jax.tree.map(jnp.zeros_like, params["heatmap"]["velocity"])
-    probe = temporal_gain.dense_velocity_at_centres(config, {**variables, "params": params})
     for group in probe.values():
         if group["n"]:
             assert group["error"] == pytest.approx(group["zero_error"], rel=1e-6)
@@ -154,22 +162,7 @@ def test_match_probe_of_a_blank_correlation_by_hand(result):
     displacement is 0 (match slope 0), the argmax is channel 0, i.e. (-3, -3) cells, so
     still vehicles (GT displacement 0) are 3 sqrt(2) cells off, and their
     zero-displacement error is 0."""
-    import jax
-    import jax.numpy as jnp
-
-    from bevjax import checkpoint as checkpoint_lib
-
-    out, record = result
-    root = record["config"]["data"]["root"]
-    config = temporal_gain.variant_configs("smoke", 2, seed=0, overrides={"data.root": root})[
-        "temporal"
-    ]
-    variables, _ = checkpoint_lib.load_variables(
-        os.path.join(out, "seed_0", "temporal", "checkpoints"), config
-    )
-    params = jax.tree.map(jnp.asarray, variables["params"])
-    params["heatmap"]["motion_key"] = jax.tree.map(jnp.zeros_like, params["heatmap"]["motion_key"])
-    probe = temporal_gain.dense_velocity_at_centres(config, {**variables, "params": params})
+    probe = _probe_with_zeroed(result, "motion_key")
     groups = [g for g in probe.values() if g.get("match_n")]
     assert groups, "the smoke world's held-out frames have objects with a history"
     for group in groups:
