@@ -112,6 +112,11 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # 6.27 for the BEV match; on this grid a cell-level match cannot measure the motion
     # (docs/temporal_gain.md round 10). Off.
     m.motion_match_source = "bev"
+    # ... and with velocity_line_match, that branch's velocity gives only the direction of
+    # travel: the speed is measured by matching this map's class heatmap against the
+    # previous map's at points behind each cell along that direction (0-8 m, a 1-D search
+    # like stereo's along the epipolar line), or kept from the branch where nothing matches.
+    m.velocity_line_match = False
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
     # regression heads). With query_init='heatmap' each query starts from its peak's box
@@ -448,6 +453,8 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
          "velocity_correlation", "chooses what the correlation volume compares"),
         ("velocity_history_only", m.get("velocity_history_only", False),
          "velocity_correlation", "reads only the correlation volume"),
+        ("velocity_line_match", m.get("velocity_line_match", False), "velocity_from_history",
+         "measures the speed of the history-reading velocity branch"),
     ):  # fmt: skip
         if active and not m.get(needed, False):
             raise ValueError(f"config.model.{setting} {reason}: set config.model.{needed}=True")

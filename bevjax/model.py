@@ -104,6 +104,7 @@ class BEVFormer(nn.Module, kw_only=True):
     velocity_from_displacement: bool = False  # ... whose soft-argmax motion it starts from
     velocity_history_only: bool = False  # ... which reads only the correlation, not the maps
     motion_match_source: str = "bev"  # ... correlating the maps ('bev') or their heatmaps
+    velocity_line_match: bool = False  # ... whose speed a match along its direction measures
     heatmap_box: bool = False  # ... and a box per centre cell (the queries' priors)
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)

@@ -74,6 +74,7 @@ HISTORY_SWITCHES = (
     "velocity_correlation",
     "velocity_from_displacement",
     "velocity_history_only",
+    "velocity_line_match",
 )
 
 MODELS = ("temporal", "static")

@@ -66,6 +66,7 @@ def test_modules_take_keyword_fields_only():
         ({"model.velocity_history_only": True}, "velocity_correlation=True"),
         ({"model.motion_match_source": "flow"}, r"model\.motion_match_source must be one of"),
         ({"model.motion_match_source": "heatmap"}, "velocity_correlation=True"),
+        ({"model.velocity_line_match": True}, "velocity_from_history=True"),
         ({"train.loss.heatmap_velocity_radius": -1}, "integer >= 0, got -1"),
         ({"train.loss.motion_match_weight": -0.5}, "number >= 0, got -0.5"),
         ({"train.loss.motion_match_weight": 1.0}, "velocity_correlation=True"),

@@ -385,6 +385,74 @@ def test_heatmap_match_correlates_the_two_heatmaps():
         )
 
 
+def test_line_match_scores_peak_at_the_distance_travelled():
+    """A class-1 peak 2 m behind a class-1 cell along its direction of travel: the line's
+    score is 1 at the sample 2 m back, 0.5 halfway between cells (bilinear), 0 for
+    another class or the other direction; a half-length direction finds it twice as far
+    in samples. (1 m cells: 12 x 8 m over 12 x 8 cells; 0.25 m samples.)"""
+    from bevjax.nn.heads import line_match_scores
+
+    h, w, pc_range = 8, 12, (-6.0, -4.0, -5.0, 6.0, 4.0, 3.0)
+    now = np.zeros((1, h, w, 3), np.float32)
+    now[0, 4, 8, 1] = 1.0
+    then = np.zeros_like(now)
+    then[0, 4, 6, 1] = 1.0  # two cells (2 m) towards -x
+    along_x = np.broadcast_to(np.float32([1.0, 0.0]), (1, h, w, 2))
+
+    def scores(then, direction):
+        out = line_match_scores(jnp.asarray(now), jnp.asarray(then), jnp.asarray(direction),
+                                (h, w), pc_range, samples=33, step_m=0.25)  # fmt: skip
+        return np.asarray(out)[0, 4, 8]
+
+    line = scores(then, along_x)
+    assert line.argmax() == 8 and line[8] == pytest.approx(1.0, abs=1e-6)
+    assert line[6] == pytest.approx(0.5, abs=1e-6) and line[0] == 0.0
+    np.testing.assert_allclose(scores(np.roll(then, 1, axis=-1), along_x), 0.0, atol=1e-7)
+    np.testing.assert_allclose(scores(then, -along_x), 0.0, atol=1e-7)
+    assert scores(then, 0.5 * along_x).argmax() == 16
+
+
+def test_line_matched_velocity_by_hand():
+    """A match at 2 m over a 0.5 s gap is 4 m/s along the branch's direction; a winning
+    "no match" bin keeps the branch's velocity; no history keeps it too."""
+    from bevjax.nn.heads import line_matched_velocity
+
+    velocity = jnp.asarray([[[3.0, 4.0], [0.0, 0.0]]])  # [B=1, N=2, 2]
+    scores = jnp.full((1, 2, 33), -1e9).at[:, :, 8].set(0.0)  # bin 8: 2 m back
+    matched = line_matched_velocity(velocity, scores, jnp.float32(-1e9), jnp.asarray([2.0]))
+    np.testing.assert_allclose(np.asarray(matched[0, 0]), [2.4, 3.2], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(matched[0, 1]), 0.0, atol=1e-6)  # still: no line
+    kept = line_matched_velocity(velocity, scores - 1e9, jnp.float32(0.0), jnp.asarray([2.0]))
+    np.testing.assert_allclose(np.asarray(kept), np.asarray(velocity), rtol=1e-5, atol=1e-6)
+    alone = line_matched_velocity(velocity, scores, jnp.float32(-1e9), None)
+    np.testing.assert_array_equal(np.asarray(alone), np.asarray(velocity))
+
+
+def test_line_match_branch_without_history_is_the_branch():
+    """`velocity_line_match` adds two scalars (the match's temperature and its "no match"
+    logit); without a history the velocity is the plain branch's with the same weights,
+    with one it is measured (it changes)."""
+    from bevjax.nn.heads import BEVHeatmapHead
+
+    h, w, c = 10, 11, 8
+    fields = dict(num_classes=3, embed_dims=c, heatmap_velocity=True, velocity_from_history=True)
+    head = BEVHeatmapHead(**fields, velocity_line_match=True)
+    rng = np.random.default_rng(7)
+    bev, history = (jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32) for _ in range(2))
+    rate = jnp.asarray([2.0, 2.0])
+    variables = head.init(jax.random.key(0), bev, (h, w), history, rate)
+    params = dict(variables["params"])
+    assert params.pop("line_log_temperature").shape == ()
+    assert params.pop("line_null_logit").shape == ()
+    plain = BEVHeatmapHead(**fields).apply({"params": params}, bev, (h, w), None)
+    alone = head.apply(variables, bev, (h, w), None)
+    np.testing.assert_allclose(np.asarray(alone["velocity"]), np.asarray(plain["velocity"]),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    seen = head.apply(variables, bev, (h, w), history, rate)["velocity"]
+    unmatched = BEVHeatmapHead(**fields).apply({"params": params}, bev, (h, w), history)
+    assert np.abs(np.asarray(seen - unmatched["velocity"])).max() > 1e-4
+
+
 def test_displacement_velocity_by_hand():
     """(dy, dx) cells over the gap -> (vx, vy) m/s: columns are x, rows are y, each with
     its own cell size (a 25 x 50 grid over 102.4 m: 4.096 m rows, 2.048 m columns)."""

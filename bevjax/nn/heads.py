@@ -32,6 +32,7 @@ from bevjax.nn.attention import (
     layer_norm,
     learned_bev_positions,
 )
+from bevjax.ops import bilinear_sample
 
 LOGIT_EPS = 1e-5
 # Focal-loss prior: sigmoid(bias) = 0.01 at initialisation.
@@ -356,6 +357,103 @@ def displacement_velocity(
     return metres * history_rate.astype(jnp.float32)[:, None, None, None]
 
 
+# The line search of `velocity_line_match`: 0 to 8 m back along the direction of travel
+# in 0.25 m steps (16 m/s over a 0.5 s keyframe gap).
+LINE_MATCH_STEP_M = 0.25
+LINE_MATCH_SAMPLES = 33
+# Initial scale of its match scores (as MOTION_HEATMAP_TEMPERATURE) and the initial logit
+# of its "no match" bin, which keeps the branch's own speed.
+LINE_MATCH_TEMPERATURE = 20.0
+LINE_MATCH_NULL_LOGIT = 1.0
+
+
+def line_match_scores(
+    now: jax.Array,
+    then: jax.Array,
+    direction: jax.Array,
+    bev_hw: tuple[int, int],
+    pc_range: Sequence[float],
+    samples: int = LINE_MATCH_SAMPLES,
+    step_m: float = LINE_MATCH_STEP_M,
+) -> jax.Array:
+    """How well each cell's current heatmap matches the previous heatmap at points behind
+    it along its direction of travel (a 1-D search, as stereo's along the epipolar line):
+    the direction comes from one frame, the match only finds the distance.
+
+    now, then [B, H, W, K] class heatmaps (then: the previous frame's, aligned on this
+    grid), direction [B, H, W, 2] (x, y) of travel (any length; the search runs over
+    direction x s) -> scores [B, H, W, samples] float32: sum_k now[i, j, k] x
+    then(p - s_n direction)[k] with p the cell's centre, s_n = n x step_m metres, and then(.)
+    sampled bilinearly (zeros off the map).
+    """
+    batch, height, width, classes = then.shape
+    if now.shape != then.shape or direction.shape != (batch, height, width, 2):
+        raise ValueError(
+            f"now {now.shape} and then {then.shape} must match, direction "
+            f"{direction.shape} must be [B, H, W, 2]"
+        )
+    cell_x, cell_y = geometry.bev_cell_size((height, width), pc_range)
+    distance = jnp.arange(samples, dtype=jnp.float32) * step_m  # [S] metres
+    centre_x = (jnp.arange(width, dtype=jnp.float32) + 0.5) / width
+    centre_y = (jnp.arange(height, dtype=jnp.float32) + 0.5) / height
+    # normalised (x, y) = centre - s direction / extent (extent: cell size x cells)
+    back = (
+        direction.astype(jnp.float32)[..., None, :] * distance[None, None, None, :, None]
+    )  # [B, H, W, S, 2]
+    locations = jnp.stack(
+        [
+            centre_x[None, None, :, None] - back[..., 0] / (cell_x * width),
+            centre_y[None, :, None, None] - back[..., 1] / (cell_y * height),
+        ],
+        axis=-1,
+    )
+    sampled = jax.vmap(lambda v, loc: bilinear_sample(v, (height, width), loc))(
+        then.astype(jnp.float32).reshape(batch, height * width, classes), locations
+    )  # [B, H, W, S, K]
+    return jnp.einsum("bhwk,bhwsk->bhws", now.astype(jnp.float32), sampled)
+
+
+def travel_direction(velocity: jax.Array, still_mps: float = 0.1) -> jax.Array:
+    """velocity [..., 2] -> the direction of travel [..., 2]: unit length above
+    `still_mps`, proportionally shorter below it (a still branch searches no line)."""
+    speed = jnp.sqrt(jnp.sum(velocity.astype(jnp.float32) ** 2, -1, keepdims=True) + 1e-12)
+    return velocity / jnp.maximum(speed, still_mps)
+
+
+def line_matched_velocity(
+    velocity: jax.Array,
+    scores: jax.Array,
+    null_logit: jax.Array,
+    history_rate: jax.Array | None,
+    step_m: float = LINE_MATCH_STEP_M,
+) -> jax.Array:
+    """The speed of `velocity` measured by the line match (`velocity_line_match`).
+
+    velocity [B, N, 2] m/s (the branch's: its direction, and its speed as the fallback),
+    scores [B, N, S] scaled `line_match_scores` (sample n at n x step_m metres back),
+    null_logit [] (the "no match" bin's logit), history_rate [B] 1/s (None or 0: no
+    history) -> [B, N, 2] m/s: `travel_direction(velocity)` x the distance expected under
+    softmax([scores, null]) (the null bin's distance: the branch's speed x the gap) x rate;
+    rows without a history keep `velocity`.
+    """
+    batch, cells, _ = velocity.shape
+    velocity = velocity.astype(jnp.float32)
+    speed = jnp.sqrt(jnp.sum(velocity**2, -1, keepdims=True) + 1e-12)  # [B, N, 1]
+    direction = travel_direction(velocity)
+    logits = jnp.concatenate(
+        [scores.astype(jnp.float32), jnp.broadcast_to(null_logit, (batch, cells, 1))], axis=-1
+    )
+    weights = jax.nn.softmax(logits, axis=-1)
+    if history_rate is None:
+        history_rate = jnp.zeros((batch,), jnp.float32)
+    rate = history_rate.astype(jnp.float32)[:, None, None]  # [B, 1, 1]
+    distance = jnp.arange(scores.shape[-1], dtype=jnp.float32) * step_m
+    own = speed / jnp.maximum(rate, 1e-6)  # metres over the gap at the branch's speed
+    travelled = (weights[..., :-1] * distance[None, None]).sum(-1, keepdims=True)
+    travelled = travelled + weights[..., -1:] * own
+    return jnp.where(rate > 0, direction * travelled * rate, velocity)
+
+
 class BEVHeatmapHead(nn.Module, kw_only=True):
     """Auxiliary dense head (not in the paper): per-class object-centre logits on the BEV,
     and optionally each centre cell's velocity.
@@ -400,6 +498,13 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     # current BEV has the history mixed in by temporal self-attention; its heatmap is
     # trained to peak only where the objects are now.
     motion_match_source: str = "bev"
+    # The branch's velocity gives only the direction of travel; the speed is measured by
+    # `line_match_scores` between this map's class heatmap and the previous map's (the
+    # centre logits applied to each, under stop_gradient): the soft-argmax distance over
+    # the line's samples, or the branch's own speed through a learned "no match" bin,
+    # over the time between the maps (`history_rate`). Without a history, the branch's
+    # velocity as it is.
+    velocity_line_match: bool = False
     pc_range: Sequence[float] = constants.PC_RANGE
     # A box per centre cell (`losses.heatmap_box_targets` layout), the queries' priors.
     heatmap_box: bool = False
@@ -457,22 +562,23 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                 )
             y = jnp.concatenate([x, previous], axis=-1)
             measured = None
+            if self.motion_match_source == "heatmap" or self.velocity_line_match:
+                # The class heatmaps of both maps; a zero history (none there) matches
+                # nothing, not a uniform background.
+                present = jnp.any(previous != 0, axis=(1, 2, 3))[:, None, None, None]
+                now = jax.nn.sigmoid(jax.lax.stop_gradient(logits).astype(jnp.float32))
+                then = jax.nn.sigmoid(
+                    jax.lax.stop_gradient(centre_logits(previous)).astype(jnp.float32)
+                )
+                then = jnp.where(present, then, 0.0)
             if self.velocity_correlation:
                 if self.motion_match_source == "heatmap":
-                    # A zero history (none there) matches nothing, not a uniform background.
-                    present = jnp.any(previous != 0, axis=(1, 2, 3))[:, None, None, None]
-                    now = jax.nn.sigmoid(jax.lax.stop_gradient(logits).astype(jnp.float32))
-                    then = jax.nn.sigmoid(
-                        jax.lax.stop_gradient(centre_logits(previous)).astype(jnp.float32)
-                    )
                     log_temperature = self.param(
                         "motion_log_temperature",
                         nn.initializers.constant(np.log(MOTION_HEATMAP_TEMPERATURE)),
                         (),
                     )
-                    cost = jnp.exp(log_temperature) * bev_correlation(
-                        now, jnp.where(present, then, 0.0), MOTION_RADIUS
-                    )
+                    cost = jnp.exp(log_temperature) * bev_correlation(now, then, MOTION_RADIUS)
                 else:
                     # One projection for both maps, no bias: a zero history matches nothing.
                     key = nn.Dense(
@@ -504,6 +610,26 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             velocity = y.reshape(batch, cells, 2).astype(jnp.float32)
             if measured is not None:
                 velocity = velocity + measured.reshape(batch, cells, 2)
+            if self.velocity_line_match:
+                direction = travel_direction(velocity)
+                scores = line_match_scores(
+                    now,
+                    then,
+                    direction.reshape(batch, height, width, 2),
+                    (height, width),
+                    self.pc_range,
+                ).reshape(batch, cells, -1)
+                log_temperature = self.param(
+                    "line_log_temperature",
+                    nn.initializers.constant(np.log(LINE_MATCH_TEMPERATURE)),
+                    (),
+                )
+                null_logit = self.param(
+                    "line_null_logit", nn.initializers.constant(LINE_MATCH_NULL_LOGIT), ()
+                )
+                velocity = line_matched_velocity(
+                    velocity, jnp.exp(log_temperature) * scores, null_logit, history_rate
+                )
             outputs["velocity"] = velocity
         elif self.heatmap_velocity:
             outputs["velocity"] = flat(branch("velocity", "velocity_conv", 2)(x))
