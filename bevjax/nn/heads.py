@@ -361,10 +361,13 @@ def displacement_velocity(
 # in 0.25 m steps (16 m/s over a 0.5 s keyframe gap).
 LINE_MATCH_STEP_M = 0.25
 LINE_MATCH_SAMPLES = 33
-# Initial scale of its match scores (as MOTION_HEATMAP_TEMPERATURE) and the initial logit
-# of its "no match" bin, which keeps the branch's own speed.
-LINE_MATCH_TEMPERATURE = 20.0
-LINE_MATCH_NULL_LOGIT = 1.0
+# Its scores are divided by the line's best plus a floor (a typical peak's product is
+# 0.1-0.3), so the best sample of a clear match gets a logit near the temperature, while
+# a line with nothing on it stays near 0 and the "no match" bin (the branch's own speed)
+# wins: e^4 against 33 samples at e^0. Initial values; both are learned.
+LINE_MATCH_FLOOR = 0.05
+LINE_MATCH_TEMPERATURE = 10.0
+LINE_MATCH_NULL_LOGIT = 4.0
 
 
 def line_match_scores(
@@ -627,6 +630,7 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                 null_logit = self.param(
                     "line_null_logit", nn.initializers.constant(LINE_MATCH_NULL_LOGIT), ()
                 )
+                scores = scores / (scores.max(-1, keepdims=True) + LINE_MATCH_FLOOR)
                 velocity = line_matched_velocity(
                     velocity, jnp.exp(log_temperature) * scores, null_logit, history_rate
                 )
