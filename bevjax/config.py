@@ -116,6 +116,9 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # travel: the speed is measured by matching this map's class heatmap against the
     # previous map's at points behind each cell along that direction (0-8 m, a 1-D search
     # like stereo's along the epipolar line), or kept from the branch where nothing matches.
+    # Temporal nano, 1200 steps, seed 0: speed 2.79 m/s off (one-frame floor 3.92) where its
+    # direction is right, but dense error 5.11 against 4.91 and mAP 0.028 against 0.043
+    # overall (docs/temporal_gain.md round 11). Off.
     m.velocity_line_match = False
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
