@@ -215,7 +215,9 @@ def dense_velocity_at_centres(
     cell_x, cell_y = geometry.bev_cell_size(tuple(m.bev_hw), m.pc_range)
     span = 2 * MOTION_RADIUS + 1
     gt_v, pred_v, labels = [], [], []
-    match_gt, match_arg, match_soft, match_labels, match_speed = [], [], [], [], []
+    # per box of gt_v: the match's argmax / soft-argmax and the GT displacement (dy, dx)
+    # in cells, NaN in frames without a history or a correlation volume
+    match_arg, match_soft, match_gt = [], [], []
     for batch in evaluate_lib.eval_frames(config):
         outputs, state = step(variables, state, predict_lib.model_inputs(batch))
         boxes = np.asarray(batch["gt_boxes"], np.float32)[:1]
@@ -229,15 +231,17 @@ def dense_velocity_at_centres(
         pred_v.append(np.asarray(outputs["bev_velocity"])[0, cell[keep]])
         labels.append(label[0, keep])
         gap = float(np.asarray(outputs.get("history_gap", [0.0]))[0])
+        v = boxes[0, keep, 7:9]
         if "bev_motion_cost" in outputs and gap > 0:
             cost = np.asarray(outputs["bev_motion_cost"])[0, cell[keep]]  # [n, span^2]
             rows, cols = np.divmod(cost.argmax(-1), span)
             match_arg.append(np.stack([rows, cols], -1) - MOTION_RADIUS)
             match_soft.append(np.asarray(soft_argmax_displacement(cost, MOTION_RADIUS)))
-            v = boxes[0, keep, 7:9]
             match_gt.append(np.stack([v[:, 1] * gap / cell_y, v[:, 0] * gap / cell_x], -1))
-            match_labels.append(label[0, keep])
-            match_speed.append(np.hypot(v[:, 0], v[:, 1]))
+        else:
+            match_arg.append(np.full(v.shape, np.nan))
+            match_soft.append(np.full(v.shape, np.nan))
+            match_gt.append(np.full(v.shape, np.nan))
     g, p, label = (np.concatenate(a) for a in (gt_v, pred_v, labels))
     speed = np.hypot(g[:, 0], g[:, 1])
     vehicle = np.isin(label, vehicles)
@@ -246,16 +250,8 @@ def dense_velocity_at_centres(
         "still_vehicles": vehicle & (speed <= 0.5),
         "pedestrians": label == pedestrian,
     }
-    if match_gt:
-        mg, ma, ms, ml, m_speed = (
-            np.concatenate(a) for a in (match_gt, match_arg, match_soft, match_labels, match_speed)
-        )
-        m_vehicle = np.isin(ml, vehicles)
-        match_groups = {
-            "moving_vehicles": m_vehicle & (m_speed > 0.5),
-            "still_vehicles": m_vehicle & (m_speed <= 0.5),
-            "pedestrians": ml == pedestrian,
-        }
+    ma, ms, mg = (np.concatenate(a) for a in (match_arg, match_soft, match_gt))
+    matched = np.isfinite(mg[:, 0])
     out = {}
     for name, sel in groups.items():
         gg, pp = g[sel], p[sel]
@@ -270,8 +266,8 @@ def dense_velocity_at_centres(
                 else float("nan")
             ),
         }
-        if match_gt and match_groups[name].any():
-            mine = match_groups[name]
+        mine = sel & matched
+        if mine.any():
             out[name].update({
                 "match_n": int(mine.sum()),
                 "match_error": float(np.hypot(*(ma[mine] - mg[mine]).T).mean()),
