@@ -76,6 +76,11 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     m.pc_range = constants.PC_RANGE
     m.post_center_range = constants.POST_CENTER_RANGE
     m.max_detections = 300
+    # Decoding: a detection faster than this (m/s) that faces away from its own velocity is
+    # turned around (a vehicle drives forwards; 0: off, as in the paper). The model's
+    # velocity knows the direction of travel where its sin / cos heading confuses front
+    # and back (synthetic nano turns it on; docs/temporal_gain.md round 12).
+    m.heading_from_motion_mps = 0.0
     m.dropout = 0.1
     # Auxiliary BEV centre-heatmap head (CenterPoint-style, not in the paper): dense
     # supervision of the encoder that speeds up early training; nano turns it on.
@@ -443,6 +448,16 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
     _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
     _one_of("model.can_bus_mode", m.can_bus_mode, CAN_BUS_MODES)
     _one_of("model.query_init", m.get("query_init", "learned"), QUERY_INITS)
+    heading_speed = m.get("heading_from_motion_mps", 0.0)
+    if (
+        isinstance(heading_speed, bool)
+        or not isinstance(heading_speed, numbers.Real)
+        or not (heading_speed >= 0.0)
+    ):
+        raise ValueError(
+            "config.model.heading_from_motion_mps must be a speed >= 0 (m/s; 0 turns it off), "
+            f"got {heading_speed!r}"
+        )
     _one_of("model.motion_match_source", m.get("motion_match_source", "bev"), MOTION_MATCH_SOURCES)
     # Switches of the history-reading velocity branch that refine another switch.
     for setting, active, needed, reason in (
@@ -660,6 +675,11 @@ def synthetic_config(
     # zeroed, NDS 0.119 against 0.099 for the static model (docs/temporal_gain.md, round 5).
     m.heatmap_velocity = True
     m.velocity_from_history = m.velocity_correlation = m.temporal
+    # Detections that move faster than 0.5 m/s face the way their velocity points: the
+    # heading regression gets a box's axis right but its front and back wrong about half
+    # the time (temporal nano, 1200 steps, seed 0: mAOE 1.34 -> 1.12, car AOE 1.73 -> 1.15,
+    # truck 0.90 -> 0.43; docs/temporal_gain.md round 12).
+    m.heading_from_motion_mps = 0.5
     # Detection and map segmentation trained jointly (paper Table 4; the world has BEV
     # masks). Temporal nano, 1200 steps, one run each: NDS 0.077 / mAP 0.035 with the
     # head against 0.066 / 0.021 without.

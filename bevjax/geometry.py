@@ -617,3 +617,26 @@ def decode_boxes(code: jax.Array) -> jax.Array:
     yaw = jnp.arctan2(sin_yaw, cos_yaw)
     boxes = [x, y, z, jnp.exp(log_w), jnp.exp(log_l), jnp.exp(log_h), yaw, vx, vy]
     return jnp.stack(boxes, axis=-1)
+
+
+def face_direction_of_travel(boxes: jax.Array, min_speed: float) -> jax.Array:
+    """Boxes turned by pi where they move (speed > `min_speed` m/s) away from the way
+    they face (yaw more than 90 degrees off the velocity's direction): a vehicle drives
+    forwards. A camera model often gets a box's axis right and its front and back wrong
+    (the sin / cos regression of an unsure heading lands near either sign), while the
+    velocity's sign comes from the motion.
+
+    Args:
+      boxes: `[..., 9]` (x, y, z, w, l, h, yaw, vx, vy).
+      min_speed: m/s; below it (or with NaN velocities) the yaw is kept.
+    Returns:
+      `[..., 9]` float32, yaw in (-pi, pi]; everything but the yaw unchanged.
+    """
+    _check_last_dim("boxes", boxes, 9)
+    boxes = jnp.asarray(boxes, _compute_dtype(boxes))
+    yaw, vx, vy = boxes[..., 6], boxes[..., 7], boxes[..., 8]
+    heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+    along = jnp.sum(heading * boxes[..., 7:9], -1)  # the velocity's part along the heading
+    backwards = (jnp.hypot(vx, vy) > min_speed) & (along < 0.0)
+    turned = jnp.where(yaw > 0.0, yaw - jnp.pi, yaw + jnp.pi)
+    return boxes.at[..., 6].set(jnp.where(backwards, turned, yaw))

@@ -216,6 +216,7 @@ def _jitted_predict(config: ml_collections.ConfigDict) -> Callable:
             outputs["box_code"][-1],
             int(m.max_detections),
             tuple(m.post_center_range),
+            float(m.get("heading_from_motion_mps", 0.0)),
         )
         if "seg_logits" in outputs:  # the map segmentation head: last layer's masks
             height, width = m.bev_hw

@@ -71,6 +71,8 @@ def test_modules_take_keyword_fields_only():
         ({"train.loss.motion_match_weight": -0.5}, "number >= 0, got -0.5"),
         ({"train.loss.motion_match_weight": 1.0}, "velocity_correlation=True"),
         ({"model.heatmap_box": True}, "branch of the heatmap head"),
+        ({"model.heading_from_motion_mps": -1.0}, r"heading_from_motion_mps must be a speed"),
+        ({"model.heading_from_motion_mps": float("nan")}, r"speed >= 0 .*got nan"),
     ],
 )
 def test_validate_names_the_fields(change, message):

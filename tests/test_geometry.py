@@ -503,6 +503,27 @@ def test_box_code_hand_case_and_round_trip(rng):
     assert g.encode_boxes(jnp.asarray(boxes, jnp.bfloat16)).dtype == jnp.float32
 
 
+def test_face_direction_of_travel_by_hand():
+    """Moving boxes that face away from their velocity turn by pi; nothing else changes."""
+    box = np.array([1.0, 2.0, 0.5, 1.9, 4.5, 1.6, 0.0, 0.0, 0.0], np.float32)
+    cases = [  # (yaw, vx, vy) -> yaw out
+        ((0.0, -3.0, 0.0), math.pi),  # backwards: turned, to +pi (the range is (-pi, pi])
+        ((0.0, 3.0, 0.0), 0.0),  # forwards: kept
+        ((0.0, -0.4, 0.0), 0.0),  # backwards but slower than 0.5 m/s: kept
+        ((math.pi, 2.0, 0.1), 0.0),  # the other way round
+        ((-math.pi / 2, 0.3, 1.0), math.pi / 2),  # 73 degrees off the backward axis
+        ((0.3, 0.1, 3.0), 0.3),  # 80 degrees off: still forwards
+        ((1.0, float("nan"), 0.0), 1.0),  # unknown velocity: kept
+    ]
+    boxes = np.stack([box] * len(cases))
+    for i, ((yaw, vx, vy), _) in enumerate(cases):
+        boxes[i, 6:9] = (yaw, vx, vy)
+    out = np.asarray(g.face_direction_of_travel(boxes, 0.5))
+    np.testing.assert_allclose(out[:, 6], [want for _, want in cases], atol=1e-6)
+    np.testing.assert_array_equal(np.delete(out, 6, axis=1), np.delete(boxes, 6, axis=1))
+    assert np.all((out[:, 6] > -math.pi) & (out[:, 6] <= np.float32(math.pi)))
+
+
 def test_box_code_shape_errors():
     with pytest.raises(ValueError, match=r"boxes must have shape \[..., 9\]"):
         g.encode_boxes(np.zeros((4, 7)))

@@ -4,6 +4,7 @@ labels of the paper presets, and output shapes of every ablation variant."""
 import contextlib
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -279,6 +280,19 @@ def test_decode_detections_by_hand():
     np.testing.assert_allclose(detections["scores"][0, 0], jax.nn.sigmoid(3.0), rtol=1e-6)
     # query 0 sits at x = 70 m, outside the post-center range
     np.testing.assert_array_equal(detections["valid"][0, :3], [True, False, True])
+
+
+def test_decode_detections_turns_boxes_that_drive_backwards():
+    """heading_from_motion_mps: a detection moving against its heading faces its velocity;
+    0 (the paper's decode) keeps every yaw."""
+    logits = jnp.full((1, 2, 10), -10.0).at[0, 0, 0].set(3.0).at[0, 1, 0].set(2.0)
+    code = jnp.zeros((1, 2, 10)).at[..., 7].set(1.0)  # yaw 0 for both
+    code = code.at[0, 0, 8].set(-4.0).at[0, 1, 8].set(4.0)  # query 0 drives backwards
+    kept = decode_detections(logits, code, max_detections=2)
+    turned = decode_detections(logits, code, max_detections=2, heading_from_motion_mps=0.5)
+    np.testing.assert_allclose(kept["boxes"][0, :, 6], [0.0, 0.0])
+    np.testing.assert_allclose(turned["boxes"][0, :, 6], [math.pi, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(turned["boxes"][..., :6], kept["boxes"][..., :6])
 
 
 def test_relative_can_bus_matches_the_data_pipeline():

@@ -756,13 +756,16 @@ def decode_detections(
     box_code: jax.Array,
     max_detections: int = 300,
     post_center_range: Sequence[float] = constants.POST_CENTER_RANGE,
+    heading_from_motion_mps: float = 0.0,
 ) -> dict[str, jax.Array]:
     """NMS-free decode of one layer's outputs (use the last).
 
     cls_logits [B, Q, classes], box_code [B, Q, 10] -> boxes [B, K, 9], scores [B, K],
     labels [B, K] int32, valid [B, K] bool with K = min(max_detections, Q * classes): the top
     K sigmoid scores over queries x classes (label = index % classes, query = index //
-    classes); valid marks centres inside `post_center_range`.
+    classes); valid marks centres inside `post_center_range`. With
+    `heading_from_motion_mps` > 0, boxes faster than that which face away from their own
+    velocity are turned around (`geometry.face_direction_of_travel`; not in the paper).
     """
     batch, num_queries, num_classes = cls_logits.shape
     k = min(max_detections, num_queries * num_classes)
@@ -772,6 +775,8 @@ def decode_detections(
     query_index = top_index // num_classes
     codes = jnp.take_along_axis(box_code.astype(jnp.float32), query_index[..., None], axis=1)
     boxes = geometry.decode_boxes(codes)
+    if heading_from_motion_mps > 0.0:
+        boxes = geometry.face_direction_of_travel(boxes, heading_from_motion_mps)
     lo = jnp.asarray(post_center_range[:3], jnp.float32)
     hi = jnp.asarray(post_center_range[3:], jnp.float32)
     valid = jnp.all(
