@@ -1,11 +1,13 @@
 """Synthetic world: determinism, rendering vs lidar2img (+-1 px after every transform),
 visibility / point counts, BEV segmentation."""
 
+import json
 import math
 
 import numpy as np
 import pytest
 
+from bevjax import config as config_lib
 from bevjax.data import synthetic
 from bevjax.data import transforms as T
 from bevjax.data.nuscenes import NuScenesSource
@@ -237,6 +239,48 @@ def test_distorted_cameras_render_and_rectify_consistently(tmp_path):
     # The raw (distorted) image differs from the rectified one: rectification happened.
     assert not np.array_equal(frame["images"][0], rendered.images[0])
     assert _check_projection(frame, "distorted, rectified") == 6
+
+
+def test_traffic_faces_its_lanes_way_moving_or_stopped():
+    """Every vehicle of a traffic lane faces that lane's direction of travel, also in a
+    stopped queue (world version 2; version 1 had oncoming queues facing the ego's way)."""
+    lane_way = {-1.5: 1.0, 0.5: -1.0, 1.5: -1.0}  # lateral (lanes) -> along the road or not
+    seen = {"moving": 0, "stopped oncoming": 0}
+    for index in range(12):
+        scene = synthetic.make_scene(0, index)
+        objs = scene.objects
+        _, yaws = objs.poses(scene.road, 0.0)
+        _, heading = scene.road.at(objs.s0, objs.lateral)
+        for k in range(len(objs)):
+            lane = round(float(objs.lateral[k]) / synthetic.LANE_WIDTH, 2)
+            if not objs.on_road[k] or lane not in lane_way or objs.label[k] > 4:
+                continue  # (labels 0-4: the vehicle classes)
+            facing = math.pi * (lane_way[lane] < 0)
+            off = (yaws[k] - heading[k] - facing + math.pi) % (2 * math.pi) - math.pi
+            assert abs(off) < 1e-9, (index, k, lane, objs.speed[k])
+            if objs.speed[k] != 0.0:
+                seen["moving"] += 1
+            elif facing:
+                seen["stopped oncoming"] += 1
+    assert seen["moving"] > 50 and seen["stopped oncoming"] > 0, seen
+
+
+def test_a_world_of_another_generator_version_is_refused(tmp_path):
+    from bevjax.data import DataFormatError, check_world_version, make_source
+
+    root = str(tmp_path)
+    synthetic.generate_synthetic(root, 1, 1, 0.1, seed=9, formats=("nuscenes",), workers=1)
+    world = tmp_path / synthetic.WORLD_FILE
+    assert json.loads(world.read_text())["world_version"] == synthetic.WORLD_VERSION
+    check_world_version(root)  # this code's world passes
+    stale = json.loads(world.read_text())
+    del stale["world_version"]  # as version 1 wrote it
+    world.write_text(json.dumps(stale))
+    config = config_lib.synthetic_config("smoke")
+    config.data.root = root
+    with pytest.raises(DataFormatError, match=r"written by version 1 of the generator.*delete"):
+        make_source(config, "train")
+    assert world.exists() and (tmp_path / synthetic.SYNTHETIC_VERSION).is_dir()  # kept
 
 
 def test_segmentation_lookup_matches_frame_boxes(tmp_path):

@@ -55,6 +55,26 @@ def _synthetic_ready(root: str) -> bool:
     return os.path.isfile(os.path.join(root, SYNTHETIC_VERSION, "scene.json"))
 
 
+def check_world_version(root: str) -> None:
+    """`DataFormatError` where the synthetic world under `root` was written by another
+    version of the generator (`synthetic.WORLD_VERSION`; a world file without one is
+    version 1): its images and boxes are not this code's world. Nothing is deleted."""
+    from bevjax.data.common import read_json
+    from bevjax.data.synthetic import WORLD_FILE, WORLD_VERSION
+
+    world = os.path.join(root, WORLD_FILE)
+    if not os.path.isfile(world):
+        return
+    written = read_json(world, dict, "the synthetic world's settings").get("world_version", 1)
+    if written != WORLD_VERSION:
+        raise DataFormatError(
+            f"{world}: this synthetic world was written by version {written} of the "
+            f"generator, this code writes version {WORLD_VERSION} (bevjax.data.synthetic."
+            f"WORLD_VERSION says what changed): delete {root} (it is generated again) or set "
+            "config.data.root to another directory"
+        )
+
+
 def generates_synthetic(config: ml_collections.ConfigDict) -> bool:
     """Whether `make_source(config, ...)` generates a synthetic world when it is missing:
     source 'synthetic', or 'waymo' with `data.waymo.synthetic` (the world's Waymo export)."""
@@ -84,6 +104,7 @@ def _synthetic_waymo_root(data: ml_collections.ConfigDict) -> str:
     )
     world = os.path.join(root, WORLD_FILE)
     if os.path.isfile(world):  # written last: the world is complete
+        check_world_version(root)
         from bevjax.data.common import read_json
 
         written = read_json(world, dict, "the synthetic world's settings").get("formats", [])
@@ -152,6 +173,7 @@ def make_source(config: ml_collections.ConfigDict, split: str | None):
                 syn.seed,
                 formats=tuple(syn.formats),
             )
+        check_world_version(root)
         source = NuScenesSource(
             root,
             SYNTHETIC_VERSION,

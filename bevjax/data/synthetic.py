@@ -55,6 +55,11 @@ from bevjax.data.common import (
 from bevjax.data.splits import deterministic_split
 
 SYNTHETIC_VERSION = "v1.0-synthetic"
+# The generator's version, recorded in WORLD_FILE: a dataset written by another version
+# holds another world (its images and boxes no longer match this code's scenes, which
+# the BEV masks are rebuilt from). 2: stopped queues in the oncoming lanes face their
+# lane's way (version 1 had them facing the ego's).
+WORLD_VERSION = 2
 # What generate_synthetic writes: nuScenes tables + JPEGs, one MCAP file per scene, one
 # Waymo v2 context per scene (`waymo.SceneWaymoWriter`: five of the six cameras).
 FORMATS = ("nuscenes", "mcap", "waymo")
@@ -279,9 +284,18 @@ def _make_objects(
         (1.5 * LANE_WIDTH, -1),
     ):
         flow = 0.0 if rng.uniform() < 0.15 else rng.uniform(3.0, 14.0)
+        # A stopped queue faces its lane's way too (its speed, -0.0, does not say so).
+        facing = math.pi if direction < 0 and flow == 0.0 else 0.0
         for s0 in spaced(14.0, 45.0):
             name = traffic[rng.integers(len(traffic))]
-            add(name, s0=s0, speed=direction * flow, lateral=lateral, stopped=flow == 0.0)
+            add(
+                name,
+                s0=s0,
+                speed=direction * flow,
+                lateral=lateral,
+                yaw_offset=facing,
+                stopped=flow == 0.0,
+            )
     # Pedestrians on the sidewalks, walking (slowly) or standing.
     for side in (-1, 1):
         for s0 in spaced(6.0, 30.0):
@@ -1177,6 +1191,7 @@ def generate_synthetic(
     # What rebuilds the world (for BEV segmentation ground truth of any frame).
     with open(os.path.join(root, WORLD_FILE), "w") as f:
         world = {"seed": seed, "num_scenes": num_scenes, "config": dataclasses.asdict(config)}
+        world["world_version"] = WORLD_VERSION
         json.dump({**world, "formats": list(formats)}, f)
     return {
         "root": root,
