@@ -677,8 +677,9 @@ def synthetic_config(
     m.velocity_from_history = m.velocity_correlation = m.temporal
     # Detections that move faster than 0.5 m/s face the way their velocity points: the
     # heading regression gets a box's axis right but its front and back wrong about half
-    # the time (temporal nano, 1200 steps, seed 0: mAOE 1.34 -> 1.12, car AOE 1.73 -> 1.15,
-    # truck 0.90 -> 0.43; docs/temporal_gain.md round 12).
+    # the time (temporal nano, 1200 steps, seed 0, the same checkpoint scored both ways:
+    # mAOE 1.140 -> 0.895, NDS 0.102 -> 0.113, car AOE 1.56 -> 0.97; docs/temporal_gain.md
+    # round 12).
     m.heading_from_motion_mps = 0.5
     # Detection and map segmentation trained jointly (paper Table 4; the world has BEV
     # masks). Temporal nano, 1200 steps, one run each: NDS 0.077 / mAP 0.035 with the
