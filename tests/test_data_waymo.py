@@ -538,6 +538,9 @@ def test_table_waymo_synthetic_rows_build_and_read_the_export(synthetic_waymo_ro
     config.data.root = str(other)
     with pytest.raises(DataFormatError, match="synthetic_world.json: .* without the Waymo export"):
         make_source(config, "train")
+    (other / "synthetic_world.json").write_text(json.dumps({"seed": 0, "formats": ["waymo"]}))
+    with pytest.raises(DataFormatError, match="written by version 1 of the generator"):
+        make_source(config, "train")  # an export of an older world
     config.data.synthetic.formats = ("nuscenes",)
     with pytest.raises(ValueError, match="formats must include 'waymo'"):
         make_source(config, "train")

@@ -104,7 +104,6 @@ def _synthetic_waymo_root(data: ml_collections.ConfigDict) -> str:
     )
     world = os.path.join(root, WORLD_FILE)
     if os.path.isfile(world):  # written last: the world is complete
-        check_world_version(root)
         from bevjax.data.common import read_json
 
         written = read_json(world, dict, "the synthetic world's settings").get("formats", [])
@@ -114,6 +113,7 @@ def _synthetic_waymo_root(data: ml_collections.ConfigDict) -> str:
                 f"(formats {written or 'nuscenes, mcap'}); set config.data.root to another "
                 "directory (it is generated there) or delete this one"
             )
+        check_world_version(root)
         return root
     generate_synthetic(
         root, syn.num_scenes, syn.samples_per_scene, syn.scale, syn.seed, formats=formats
