@@ -125,6 +125,11 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # direction is right, but dense error 5.11 against 4.91 and mAP 0.028 against 0.043
     # overall (docs/temporal_gain.md round 11). Off.
     m.velocity_line_match = False
+    # ... and with velocity_line_gate_mps > 0, that branch's own velocity gets its own loss
+    # and gives the line's direction under stop_gradient (the match's loss cannot turn
+    # it), and cells where the branch is slower than this keep the branch's velocity (a
+    # still object is not searched for). Off (0).
+    m.velocity_line_gate_mps = 0.0
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
     # regression heads). With query_init='heatmap' each query starts from its peak's box
@@ -448,16 +453,12 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
     _one_of("model.history_alignment", m.history_alignment, HISTORY_ALIGNMENTS)
     _one_of("model.can_bus_mode", m.can_bus_mode, CAN_BUS_MODES)
     _one_of("model.query_init", m.get("query_init", "learned"), QUERY_INITS)
-    heading_speed = m.get("heading_from_motion_mps", 0.0)
-    if (
-        isinstance(heading_speed, bool)
-        or not isinstance(heading_speed, numbers.Real)
-        or not (heading_speed >= 0.0)
-    ):
-        raise ValueError(
-            "config.model.heading_from_motion_mps must be a speed >= 0 (m/s; 0 turns it off), "
-            f"got {heading_speed!r}"
-        )
+    for setting in ("heading_from_motion_mps", "velocity_line_gate_mps"):
+        speed = m.get(setting, 0.0)
+        if isinstance(speed, bool) or not isinstance(speed, numbers.Real) or not (speed >= 0.0):
+            raise ValueError(
+                f"config.model.{setting} must be a speed >= 0 (m/s; 0 turns it off), got {speed!r}"
+            )
     _one_of("model.motion_match_source", m.get("motion_match_source", "bev"), MOTION_MATCH_SOURCES)
     # Switches of the history-reading velocity branch that refine another switch.
     for setting, active, needed, reason in (
@@ -473,6 +474,8 @@ def validate_model(m: ml_collections.ConfigDict) -> None:
          "velocity_correlation", "reads only the correlation volume"),
         ("velocity_line_match", m.get("velocity_line_match", False), "velocity_from_history",
          "measures the speed of the history-reading velocity branch"),
+        ("velocity_line_gate_mps", m.get("velocity_line_gate_mps", 0.0) != 0,
+         "velocity_line_match", "gates the line match"),
     ):  # fmt: skip
         if active and not m.get(needed, False):
             raise ValueError(f"config.model.{setting} {reason}: set config.model.{needed}=True")

@@ -105,6 +105,7 @@ class BEVFormer(nn.Module, kw_only=True):
     velocity_history_only: bool = False  # ... which reads only the correlation, not the maps
     motion_match_source: str = "bev"  # ... correlating the maps ('bev') or their heatmaps
     velocity_line_match: bool = False  # ... whose speed a match along its direction measures
+    velocity_line_gate_mps: float = 0.0  # ... only where the branch moves faster (own loss)
     heatmap_box: bool = False  # ... and a box per centre cell (the queries' priors)
     query_init: str = "learned"  # 'heatmap': object queries at the heatmap's peaks
     seg_head: bool = False  # map segmentation head (SPEC 4)
@@ -254,6 +255,8 @@ class BEVFormer(nn.Module, kw_only=True):
                 outputs["bev_heatmap"] = dense["logits"]
                 if "velocity" in dense:
                     outputs["bev_velocity"] = dense["velocity"]
+                if "velocity_branch" in dense:
+                    outputs["bev_velocity_branch"] = dense["velocity_branch"]
                 if "box" in dense:
                     outputs["bev_box"] = dense["box"]
             cls_logits, box_code = self.head(

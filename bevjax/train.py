@@ -404,6 +404,7 @@ def _all_finite(tree: PyTree) -> jax.Array:
 _AUX_LOSSES = (
     "loss_heatmap",
     "loss_heatmap_velocity",
+    "loss_heatmap_velocity_branch",
     "loss_motion_match",
     "loss_heatmap_box",
     "loss_seg",
@@ -443,6 +444,11 @@ def clip_loss(
             outputs["bev_velocity"], gt_boxes, gt_labels, config, axis_name=axis_name
         )
         loss = loss + aux["loss_heatmap_velocity"]
+    if "bev_velocity_branch" in outputs:  # config.model.velocity_line_gate_mps > 0
+        aux["loss_heatmap_velocity_branch"] = losses.heatmap_velocity_loss(
+            outputs["bev_velocity_branch"], gt_boxes, gt_labels, config, axis_name=axis_name
+        )
+        loss = loss + aux["loss_heatmap_velocity_branch"]
     if "bev_motion_cost" in outputs and config.train.loss.get("motion_match_weight", 0.0) > 0:
         aux["loss_motion_match"] = losses.motion_match_loss(
             outputs["bev_motion_cost"],

@@ -73,6 +73,8 @@ def test_modules_take_keyword_fields_only():
         ({"model.heatmap_box": True}, "branch of the heatmap head"),
         ({"model.heading_from_motion_mps": -1.0}, r"heading_from_motion_mps must be a speed"),
         ({"model.heading_from_motion_mps": float("nan")}, r"speed >= 0 .*got nan"),
+        ({"model.velocity_line_gate_mps": -0.5}, r"velocity_line_gate_mps must be a speed"),
+        ({"model.velocity_line_gate_mps": 0.5}, "velocity_line_match=True"),
     ],
 )
 def test_validate_names_the_fields(change, message):

@@ -453,6 +453,74 @@ def test_line_match_branch_without_history_is_the_branch():
     assert np.abs(np.asarray(seen - unmatched["velocity"])).max() > 1e-4
 
 
+def test_line_matched_velocity_along_a_given_direction():
+    """Given the direction the line was searched along, the speed goes along it, not
+    along the branch's own velocity (which still gives the no-match bin's speed)."""
+    from bevjax.nn.heads import line_matched_velocity
+
+    velocity = jnp.asarray([[[3.0, 4.0]]])  # 5 m/s
+    along_x = jnp.asarray([[[1.0, 0.0]]])
+    scores = jnp.full((1, 1, 33), -1e9).at[:, :, 8].set(0.0)  # 2 m back
+    matched = line_matched_velocity(
+        velocity, scores, jnp.float32(-1e9), jnp.asarray([2.0]), direction=along_x
+    )
+    np.testing.assert_allclose(np.asarray(matched), [[[4.0, 0.0]]], rtol=1e-5, atol=1e-6)
+    kept = line_matched_velocity(
+        velocity, scores - 1e9, jnp.float32(0.0), jnp.asarray([2.0]), direction=along_x
+    )
+    np.testing.assert_allclose(np.asarray(kept), [[[5.0, 0.0]]], rtol=1e-5, atol=1e-6)
+
+
+def test_gated_line_match_keeps_slow_cells_and_cannot_turn_the_direction():
+    """`velocity_line_gate_mps`: the branch's own velocity is an output (the plain
+    branch's, same weights); cells slower than the gate keep it exactly, faster ones are
+    measured along it; and the match's output has no gradient that turns the direction
+    (it has one without the gate)."""
+    from bevjax.nn.heads import BEVHeatmapHead
+
+    h, w, c = 10, 11, 8
+    fields = dict(num_classes=3, embed_dims=c, heatmap_velocity=True, velocity_from_history=True)
+    rng = np.random.default_rng(3)
+    bev, history = (jnp.asarray(rng.normal(size=(2, h * w, c)), jnp.float32) for _ in range(2))
+    rate = jnp.asarray([2.0, 2.0])
+    probe = BEVHeatmapHead(**fields, velocity_line_match=True, velocity_line_gate_mps=1e-3)
+    variables = probe.init(jax.random.key(0), bev, (h, w), history, rate)
+    branch = probe.apply(variables, bev, (h, w), history, rate)["velocity_branch"]
+    params = {k: v for k, v in variables["params"].items() if not k.startswith("line_")}
+    plain = BEVHeatmapHead(**fields).apply({"params": params}, bev, (h, w), history)
+    np.testing.assert_allclose(np.asarray(branch), np.asarray(plain["velocity"]),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    speed = np.linalg.norm(np.asarray(branch), axis=-1)
+    gate = float(np.median(speed))
+    gated = BEVHeatmapHead(**fields, velocity_line_match=True, velocity_line_gate_mps=gate)
+    out = np.asarray(gated.apply(variables, bev, (h, w), history, rate)["velocity"])
+    slow, fast = speed <= gate, speed > gate
+    assert slow.sum() > 10 and fast.sum() > 10
+    np.testing.assert_array_equal(out[slow], np.asarray(branch)[slow])
+    cross = out[..., 0] * np.asarray(branch)[..., 1] - out[..., 1] * np.asarray(branch)[..., 0]
+    np.testing.assert_allclose(cross, 0.0, atol=1e-4)  # measured along the branch's direction
+    assert np.abs(out[fast] - np.asarray(branch)[fast]).max() > 1e-3
+
+    # The component across the branch's (fixed) direction at the measured cells: zero;
+    # its gradient with respect to the branch's output bias is what would turn the
+    # direction there (the slow cells are the branch's own velocity, trained as such).
+    unit = np.asarray(branch) / np.maximum(speed[..., None], 1e-6)
+    across = jnp.asarray(np.stack([-unit[..., 1], unit[..., 0]], -1) * fast[..., None])
+
+    def turning(head, bias):
+        p = dict(variables["params"])
+        p["velocity"] = dict(p["velocity"], bias=bias)
+        velocity = head.apply({"params": p}, bev, (h, w), history, rate)["velocity"]
+        return jnp.sum(velocity * across)
+
+    bias = variables["params"]["velocity"]["bias"]
+    free = BEVHeatmapHead(**fields, velocity_line_match=True)
+    assert np.abs(np.asarray(jax.grad(lambda b: turning(free, b))(bias))).max() > 1e-3
+    np.testing.assert_allclose(
+        np.asarray(jax.grad(lambda b: turning(gated, b))(bias)), 0.0, atol=1e-5
+    )
+
+
 def test_displacement_velocity_by_hand():
     """(dy, dx) cells over the gap -> (vx, vy) m/s: columns are x, rows are y, each with
     its own cell size (a 25 x 50 grid over 102.4 m: 4.096 m rows, 2.048 m columns)."""

@@ -310,6 +310,38 @@ def test_incomplete_checkpoint_is_never_restored(config, setup, tmp_path):
     assert not os.path.exists(partial)  # cleaned up, never read
 
 
+def test_clip_loss_adds_the_gated_branch_velocity_loss(config):
+    """`model.velocity_line_gate_mps`: the branch's own dense velocity
+    ('bev_velocity_branch') gets the dense velocity loss too, reported on its own and
+    added to the total; the line-matched velocity keeps its loss."""
+    from bevjax import losses
+
+    rng = np.random.default_rng(4)
+    batch = _clip_batch(rng, 2)
+    bev_cells = int(np.prod(config.model.bev_hw))
+    outputs = {
+        "cls_logits": jnp.asarray(rng.normal(size=(LAYERS, 2, QUERIES, CLASSES)), jnp.float32),
+        "box_code": jnp.asarray(rng.normal(size=(LAYERS, 2, QUERIES, 10)), jnp.float32),
+        "bev_velocity": jnp.asarray(rng.normal(size=(2, bev_cells, 2)), jnp.float32),
+    }
+    branch = jnp.asarray(rng.normal(size=(2, bev_cells, 2)), jnp.float32)
+    batch = {k: jnp.asarray(v) for k, v in batch.items() if k != "sample_token"}
+    without, aux_without = train.clip_loss(outputs, batch, config)
+    total, aux = train.clip_loss({**outputs, "bev_velocity_branch": branch}, batch, config)
+    expected = losses.heatmap_velocity_loss(
+        branch, batch["gt_boxes"][:, -1], batch["gt_labels"][:, -1], config
+    )
+    assert "loss_heatmap_velocity_branch" not in aux_without
+    assert float(expected) > 0
+    np.testing.assert_allclose(
+        float(aux["loss_heatmap_velocity_branch"]), float(expected), rtol=1e-6
+    )
+    np.testing.assert_allclose(float(total - without), float(expected), rtol=1e-5)
+    np.testing.assert_allclose(
+        float(aux["loss_heatmap_velocity"]), float(aux_without["loss_heatmap_velocity"]), rtol=1e-6
+    )
+
+
 def test_device_batch_drops_strings_and_narrows_float64():
     batch = train.device_batch(_clip_batch(np.random.default_rng(0), 2))
     assert "sample_token" not in batch and batch["bev2global"].dtype == np.float32

@@ -368,6 +368,9 @@ LINE_MATCH_SAMPLES = 33
 LINE_MATCH_FLOOR = 0.05
 LINE_MATCH_TEMPERATURE = 10.0
 LINE_MATCH_NULL_LOGIT = 4.0
+# `velocity_line_gate_mps`: the line's direction is the branch's unit direction at every
+# speed (the gate, not a shorter line, handles the still ones).
+UNIT_DIRECTION_EPS = 1e-6
 
 
 def line_match_scores(
@@ -429,20 +432,23 @@ def line_matched_velocity(
     null_logit: jax.Array,
     history_rate: jax.Array | None,
     step_m: float = LINE_MATCH_STEP_M,
+    direction: jax.Array | None = None,
 ) -> jax.Array:
     """The speed of `velocity` measured by the line match (`velocity_line_match`).
 
     velocity [B, N, 2] m/s (the branch's: its direction, and its speed as the fallback),
     scores [B, N, S] scaled `line_match_scores` (sample n at n x step_m metres back),
     null_logit [] (the "no match" bin's logit), history_rate [B] 1/s (None or 0: no
-    history) -> [B, N, 2] m/s: `travel_direction(velocity)` x the distance expected under
+    history) -> [B, N, 2] m/s: the direction x the distance expected under
     softmax([scores, null]) (the null bin's distance: the branch's speed x the gap) x rate;
-    rows without a history keep `velocity`.
+    rows without a history keep `velocity`. direction [B, N, 2]: the one the scores were
+    searched along (None: `travel_direction(velocity)`).
     """
     batch, cells, _ = velocity.shape
     velocity = velocity.astype(jnp.float32)
     speed = jnp.sqrt(jnp.sum(velocity**2, -1, keepdims=True) + 1e-12)  # [B, N, 1]
-    direction = travel_direction(velocity)
+    if direction is None:
+        direction = travel_direction(velocity)
     logits = jnp.concatenate(
         [scores.astype(jnp.float32), jnp.broadcast_to(null_logit, (batch, cells, 1))], axis=-1
     )
@@ -508,6 +514,12 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
     # over the time between the maps (`history_rate`). Without a history, the branch's
     # velocity as it is.
     velocity_line_match: bool = False
+    # With the line match, above 0: the branch's own velocity is an output of its own
+    # ('velocity_branch', for its own loss); the line runs along its unit direction under
+    # stop_gradient, so the match's loss cannot turn the direction; and cells where the
+    # branch is slower than this (m/s) keep the branch's velocity (a still object is not
+    # searched for, so the previous frame's peak a cell away cannot give it a speed).
+    velocity_line_gate_mps: float = 0.0
     pc_range: Sequence[float] = constants.PC_RANGE
     # A box per centre cell (`losses.heatmap_box_targets` layout), the queries' priors.
     heatmap_box: bool = False
@@ -614,7 +626,14 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
             if measured is not None:
                 velocity = velocity + measured.reshape(batch, cells, 2)
             if self.velocity_line_match:
-                direction = travel_direction(velocity)
+                gated = self.velocity_line_gate_mps > 0
+                if gated:
+                    outputs["velocity_branch"] = velocity
+                    direction = travel_direction(
+                        jax.lax.stop_gradient(velocity), still_mps=UNIT_DIRECTION_EPS
+                    )
+                else:
+                    direction = travel_direction(velocity)
                 scores = line_match_scores(
                     now,
                     then,
@@ -631,9 +650,17 @@ class BEVHeatmapHead(nn.Module, kw_only=True):
                     "line_null_logit", nn.initializers.constant(LINE_MATCH_NULL_LOGIT), ()
                 )
                 scores = scores / (scores.max(-1, keepdims=True) + LINE_MATCH_FLOOR)
-                velocity = line_matched_velocity(
-                    velocity, jnp.exp(log_temperature) * scores, null_logit, history_rate
+                matched = line_matched_velocity(
+                    velocity,
+                    jnp.exp(log_temperature) * scores,
+                    null_logit,
+                    history_rate,
+                    direction=direction,
                 )
+                if gated:
+                    speed = jnp.sqrt(jnp.sum(velocity**2, -1, keepdims=True))
+                    matched = jnp.where(speed > self.velocity_line_gate_mps, matched, velocity)
+                velocity = matched
             outputs["velocity"] = velocity
         elif self.heatmap_velocity:
             outputs["velocity"] = flat(branch("velocity", "velocity_conv", 2)(x))
