@@ -101,6 +101,7 @@ def variant_configs(
             for switch in HISTORY_SWITCHES:
                 config.model[switch] = False
             config.model.motion_match_source = "bev"
+            config.model.velocity_line_gate_mps = 0.0  # gates the line match, off above
             config.train.loss.motion_match_weight = 0.0  # no correlation volume to train
         configs[name] = config
     return configs

@@ -63,11 +63,14 @@ def test_history_switches_stay_off_in_the_static_model():
         "model.velocity_from_history": True,
         "model.velocity_correlation": True,
         "model.motion_match_source": "heatmap",
+        "model.velocity_line_match": True,
+        "model.velocity_line_gate_mps": 0.5,
     }
     configs = temporal_gain.variant_configs("smoke", 3, seed=0, overrides=overrides)
     static, temporal = configs["static"].model, configs["temporal"].model
     assert temporal.velocity_from_history and temporal.velocity_correlation
     assert not static.velocity_from_history and not static.velocity_correlation
+    assert temporal.velocity_line_gate_mps == 0.5 and static.velocity_line_gate_mps == 0.0
     assert temporal.motion_match_source == "heatmap" and static.motion_match_source == "bev"
     assert static.heatmap_velocity and temporal.heatmap_velocity
     for config in configs.values():
