@@ -123,13 +123,15 @@ def _model_config(preset: str) -> ml_collections.ConfigDict:
     # like stereo's along the epipolar line), or kept from the branch where nothing matches.
     # Temporal nano, 1200 steps, seed 0: speed 2.79 m/s off (one-frame floor 3.92) where its
     # direction is right, but dense error 5.11 against 4.91 and mAP 0.028 against 0.043
-    # overall (docs/temporal_gain.md round 11). Off; on in synthetic nano, with the gate
-    # below (round 13).
+    # overall (docs/temporal_gain.md round 11). Off.
     m.velocity_line_match = False
     # ... and with velocity_line_gate_mps > 0, that branch's own velocity gets its own loss
     # and gives the line's direction under stop_gradient (the match's loss cannot turn
     # it), and cells where the branch is slower than this keep the branch's velocity (a
-    # still object is not searched for). Off (0); 0.5 in synthetic nano (round 13).
+    # still object is not searched for). Temporal nano, 1200 steps, 0.5 m/s, 3 seeds: the
+    # moving vehicles' dense velocity 3.94 m/s off against 4.42 without it (seed 0 3.49,
+    # under the one-frame floor of 3.68), but mAVE 1.938 against 1.906, NDS 0.116 against
+    # 0.131 and mAP 0.045 against 0.056 (docs/temporal_gain.md round 13). Off (0).
     m.velocity_line_gate_mps = 0.0
     # ... with a box branch: each centre cell regresses its box (offset of the centre in
     # the cell, log sizes, z, sin / cos yaw; L1 at each GT centre cell, CenterPoint's
@@ -679,15 +681,6 @@ def synthetic_config(
     # zeroed, NDS 0.119 against 0.099 for the static model (docs/temporal_gain.md, round 5).
     m.heatmap_velocity = True
     m.velocity_from_history = m.velocity_correlation = m.temporal
-    # ... whose speed, where the branch says an object moves faster than 0.5 m/s, is
-    # measured by matching the current heatmap against the previous one along the
-    # branch's own direction (the branch trained by its own loss; round 13). Temporal nano,
-    # 1200 steps, seed 0: the dense velocity of moving vehicles 3.49 m/s off against 4.92
-    # without it, under the one-frame floor of 3.68 for the first time; mAVE 1.904 against
-    # 2.145, 0.612 of the velocity-zeroed control against 0.768; NDS 0.112 against 0.113
-    # (docs/temporal_gain.md round 13).
-    m.velocity_line_match = m.temporal
-    m.velocity_line_gate_mps = 0.5 if m.temporal else 0.0
     # Detections that move faster than 0.5 m/s face the way their velocity points: the
     # heading regression gets a box's axis right but its front and back wrong about half
     # the time (temporal nano, 1200 steps, seed 0, the same checkpoint scored both ways:
